@@ -1,0 +1,1 @@
+"""Endoscopic data: the synthetic default and the SCARED / Hamlyn / C3VD / video / folder loaders."""

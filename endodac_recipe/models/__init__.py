@@ -1,0 +1,1 @@
+"""Networks of the EndoDAC recipe: DepthNet, Pose-Intrinsics net, lighting modules."""
