@@ -1,0 +1,509 @@
+"""Self-supervised losses of EndoDAC: photometric error, smoothness, and the composite losses.
+
+Building blocks (pure functions, shapes checked at entry):
+
+- :func:`ssim_loss`, :func:`photometric_error` (paper eq. for L_p, alpha = 0.85),
+  :func:`masked_mean`, :func:`edge_aware_smoothness` (paper eq. for L_e),
+  :func:`normalise_disparity`, :func:`appearance_flow_smoothness` (AF-SfMLearner's S_b).
+
+Composite losses (``data_eval_spec.md`` §4.4), on typed inputs:
+
+- :func:`main_loss`: the loss L of depth, pose, intrinsics and the appearance-flow network.
+- :func:`position_loss`: the loss L0 of the optical-flow network.
+- :func:`main_loss_without_lighting`: L with the lighting modules off (``--lighting off``).
+
+Images are RGB in [0, 1]. A scale s of a pyramid has resolution (H / 2^s, W / 2^s); scale 0 is
+the training resolution.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from endodac_recipe.geometry import check_shape
+
+__all__ = [
+    "LightingTerms",
+    "LossWeights",
+    "MainLossBreakdown",
+    "PositionLossBreakdown",
+    "ReprojectionTerms",
+    "appearance_flow_smoothness",
+    "edge_aware_smoothness",
+    "main_loss",
+    "main_loss_without_lighting",
+    "masked_mean",
+    "normalise_disparity",
+    "photometric_error",
+    "position_loss",
+    "ssim_loss",
+]
+
+_SSIM_C1 = 0.01**2
+_SSIM_C2 = 0.03**2
+_MASK_EPS = 1e-7
+
+
+def _check_pair(a: Tensor, name_a: str, b: Tensor, name_b: str) -> None:
+    check_shape(a, name_a, ("B", "C", "H", "W"))
+    check_shape(b, name_b, ("B", "C", "H", "W"))
+    if a.shape != b.shape:
+        raise ValueError(f"{name_a} {tuple(a.shape)} and {name_b} {tuple(b.shape)} must have the same shape")
+
+
+def ssim_loss(x: Tensor, y: Tensor) -> Tensor:
+    """Per-pixel SSIM dissimilarity ``clamp((1 - SSIM(x, y)) / 2, 0, 1)`` on 3x3 windows.
+
+    Local means and (biased) variances come from a 3x3 average pool of the reflection-padded
+    inputs; ``SSIM = (2 mu_x mu_y + C1)(2 s_xy + C2) / ((mu_x^2 + mu_y^2 + C1)(s_x^2 + s_y^2 + C2))``
+    with C1 = 0.01^2, C2 = 0.03^2 (monodepth2 / AF-SfMLearner).
+
+    Args:
+        x, y: (B, C, H, W) images in [0, 1].
+
+    Returns:
+        (B, C, H, W) loss per pixel and channel, 0 where x == y.
+    """
+    _check_pair(x, "x", y, "y")
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x = F.avg_pool2d(x, 3, 1)
+    mu_y = F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    numerator = (2 * mu_x * mu_y + _SSIM_C1) * (2 * sigma_xy + _SSIM_C2)
+    denominator = (mu_x**2 + mu_y**2 + _SSIM_C1) * (sigma_x + sigma_y + _SSIM_C2)
+    return torch.clamp((1 - numerator / denominator) / 2, 0, 1)
+
+
+def photometric_error(pred: Tensor, target: Tensor, alpha: float = 0.85) -> Tensor:
+    """Per-pixel photometric error, the paper's L_p.
+
+    ``pe = alpha (1 - SSIM(I_t, I_{s->t})) / 2 + (1 - alpha) |I_t - I_{s->t}|``, each term averaged
+    over the colour channels.
+
+    Args:
+        pred: (B, C, H, W) reconstructed image.
+        target: (B, C, H, W) target image.
+        alpha: SSIM weight (0.85 in the paper).
+
+    Returns:
+        (B, 1, H, W) error per pixel.
+    """
+    _check_pair(pred, "pred", target, "target")
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    l1 = (target - pred).abs().mean(1, keepdim=True)
+    if alpha == 0.0:
+        return l1
+    return alpha * ssim_loss(pred, target).mean(1, keepdim=True) + (1 - alpha) * l1
+
+
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean over the masked elements, ``<X>_M = sum(X M) / sum(M)``.
+
+    The denominator is clamped at 1e-7, so an empty mask gives 0 instead of NaN.
+
+    Args:
+        values: (B, C, H, W) values.
+        mask: (B, 1, H, W) or (B, C, H, W) weights in [0, 1]; broadcast over channels.
+
+    Returns:
+        Scalar tensor.
+    """
+    b, c, h, w = check_shape(values, "values", ("B", "C", "H", "W"))
+    check_shape(mask, "mask", ("B", "C", "H", "W"))
+    if mask.shape[0] != b or mask.shape[2:] != (h, w) or mask.shape[1] not in (1, c):
+        raise ValueError(
+            f"mask {tuple(mask.shape)} must be (B, 1, H, W) or (B, C, H, W) for values {tuple(values.shape)}"
+        )
+    mask = mask.expand_as(values)
+    return (values * mask).sum() / mask.sum().clamp_min(_MASK_EPS)
+
+
+def _gradients(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Absolute forward differences along x (B, C, H, W-1) and y (B, C, H-1, W)."""
+    return (x[..., :, :-1] - x[..., :, 1:]).abs(), (x[..., :-1, :] - x[..., 1:, :]).abs()
+
+
+def normalise_disparity(disp: Tensor) -> Tensor:
+    """Mean-normalised inverse depth ``d / (mean_HW(d) + 1e-7)``, per image and channel.
+
+    Makes the smoothness term invariant to the scale of the depth (paper: "d represents the
+    mean-normalized inverse depth"). :func:`main_loss` applies it before :func:`edge_aware_smoothness`.
+
+    Args:
+        disp: (B, 1, H, W) disparity.
+
+    Returns:
+        (B, 1, H, W).
+    """
+    check_shape(disp, "disp", ("B", "C", "H", "W"))
+    return disp / (disp.mean(dim=(2, 3), keepdim=True) + 1e-7)
+
+
+def edge_aware_smoothness(values: Tensor, image: Tensor) -> Tensor:
+    """Edge-aware first-order smoothness, the paper's L_e.
+
+    ``S(d; I) = mean(|dx d| e^{-mean_c |dx I|}) + mean(|dy d| e^{-mean_c |dy I|})``.
+
+    It does **not** normalise ``values``: for the depth term pass
+    ``normalise_disparity(disp)``; the optical-flow smoothness passes the raw flow.
+
+    Args:
+        values: (B, C, H, W) map to smooth (C = 1 disparity, C = 2 flow).
+        image: (B, 3, H, W) image whose edges relax the penalty, same H, W.
+
+    Returns:
+        Scalar tensor.
+    """
+    b, _, h, w = check_shape(values, "values", ("B", "C", "H", "W"))
+    check_shape(image, "image", (b, "C", h, w))
+    if h < 2 or w < 2:
+        raise ValueError(f"smoothness needs at least 2x2 pixels, got {h}x{w}")
+    grad_x, grad_y = _gradients(values)
+    image_x, image_y = _gradients(image)
+    grad_x = grad_x * torch.exp(-image_x.mean(1, keepdim=True))
+    grad_y = grad_y * torch.exp(-image_y.mean(1, keepdim=True))
+    return grad_x.mean() + grad_y.mean()
+
+
+def appearance_flow_smoothness(
+    appearance_flow: Tensor, target: Tensor, registration: Tensor, mask: Tensor
+) -> Tensor:
+    """Masked edge-aware smoothness of the appearance flow, AF-SfMLearner's S_b.
+
+    ``S_b = sum(mean_c|dx A| e^{-mean_c|dx (I_0 - W)|} M_x) / sum(M_x) + (same in y)``, where
+    M_x = M[..., :-1] and M_y = M[..., :-1, :] (the mask of the first pixel of each pair). Edges
+    of the residual I_0 - W, not of the image, relax the penalty.
+
+    Args:
+        appearance_flow: (B, 3, H, W) appearance flow A at full resolution.
+        target: (B, 3, H, W) target image I_0.
+        registration: (B, 3, H, W) registered source W (pass it detached, as the reference).
+        mask: (B, 1, H, W) occlusion mask M.
+
+    Returns:
+        Scalar tensor.
+    """
+    b, c, h, w = check_shape(appearance_flow, "appearance_flow", ("B", "C", "H", "W"))
+    _check_pair(target, "target", registration, "registration")
+    check_shape(target, "target", (b, "C", h, w))
+    check_shape(mask, "mask", (b, 1, h, w))
+    grad_x, grad_y = (g.mean(1, keepdim=True) for g in _gradients(appearance_flow))
+    residual_x, residual_y = (g.mean(1, keepdim=True) for g in _gradients(target - registration))
+    mask_x, mask_y = mask[..., :, :-1], mask[..., :-1, :]
+    term_x = (grad_x * torch.exp(-residual_x) * mask_x).sum() / mask_x.sum().clamp_min(_MASK_EPS)
+    term_y = (grad_y * torch.exp(-residual_y) * mask_y).sum() / mask_y.sum().clamp_min(_MASK_EPS)
+    return term_x + term_y
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the composite losses; defaults are EndoDAC's (``options.py``, spec §4.6)."""
+
+    ssim_alpha: float = field(default=0.85, metadata={"help": "alpha of L_p (SSIM weight)."})
+    disparity_smoothness: float = field(
+        default=1e-3, metadata={"help": "lambda_disp of the edge-aware depth smoothness (AF uses 1e-4)."}
+    )
+    position_smoothness: float = field(default=1e-3, metadata={"help": "Weight of the flow smoothness in L0."})
+    transform_constraint: float = field(
+        default=0.01, metadata={"help": "Weight of |R - sg(W^0)| (refined target stays near the registration)."}
+    )
+    transform_smoothness: float = field(
+        default=0.01, metadata={"help": "Weight of the appearance-flow smoothness S_b."}
+    )
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ssim_alpha <= 1.0:
+            raise ValueError(f"ssim_alpha must be in [0, 1], got {self.ssim_alpha}")
+        for name in ("disparity_smoothness", "position_smoothness", "transform_constraint", "transform_smoothness"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+def _as_tuple(items: Sequence[Tensor], name: str) -> tuple[Tensor, ...]:
+    if isinstance(items, Tensor) or not isinstance(items, Sequence) or len(items) == 0:
+        raise TypeError(f"{name} must be a non-empty sequence of tensors, one per scale")
+    return tuple(items)
+
+
+@dataclass(frozen=True)
+class LightingTerms:
+    """What the lighting modules give the losses for one source frame f (spec §4.3).
+
+    Built by :func:`endodac_recipe.models.lighting.compute_lighting_terms`. One entry per scale s.
+
+    Attributes:
+        registration: W_f^s, source f warped by the optical flow of scale s, (B, 3, H, W).
+        appearance_flow: A_f^s upsampled to full resolution, (B, 3, H, W), in [-1, 1].
+        refined: R_f^s = clamp(I_0 + A_f^s M_f, 0, 1), the brightness-corrected target, (B, 3, H, W).
+        flow: F_f^s, the raw optical flow at its native resolution, (B, 2, H/2^s, W/2^s).
+        occlusion_mask: M_f from the scale-0 reverse flow, detached, (B, 1, H, W).
+    """
+
+    registration: tuple[Tensor, ...]
+    appearance_flow: tuple[Tensor, ...]
+    refined: tuple[Tensor, ...]
+    flow: tuple[Tensor, ...]
+    occlusion_mask: Tensor
+
+    def __post_init__(self) -> None:
+        for name in ("registration", "appearance_flow", "refined", "flow"):
+            object.__setattr__(self, name, _as_tuple(getattr(self, name), name))
+        b, _, h, w = check_shape(self.occlusion_mask, "occlusion_mask", ("B", 1, "H", "W"))
+        scales = len(self.registration)
+        for name in ("appearance_flow", "refined", "flow"):
+            if len(getattr(self, name)) != scales:
+                raise ValueError(
+                    f"LightingTerms.{name} has {len(getattr(self, name))} scales but registration has {scales}"
+                )
+        for s in range(scales):
+            for name in ("registration", "appearance_flow", "refined"):
+                check_shape(getattr(self, name)[s], f"{name}[{s}]", (b, 3, h, w))
+            check_shape(self.flow[s], f"flow[{s}]", (b, 2, "h", "w"))
+
+    @property
+    def num_scales(self) -> int:
+        return len(self.registration)
+
+
+@dataclass(frozen=True)
+class ReprojectionTerms:
+    """Depth-network outputs and depth/pose reconstructions for the main loss.
+
+    Attributes:
+        target_pyramid: color(0, s), the un-augmented target at each scale, (B, 3, H/2^s, W/2^s).
+        disparities: d_s, the sigmoid disparity at its native scale-s resolution, (B, 1, H/2^s, W/2^s).
+        reprojected: one entry per source frame f, each one image per scale: Î_f^s, source f
+            warped with the depth from d_s upsampled to full resolution, (B, 3, H, W).
+    """
+
+    target_pyramid: tuple[Tensor, ...]
+    disparities: tuple[Tensor, ...]
+    reprojected: tuple[tuple[Tensor, ...], ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "target_pyramid", _as_tuple(self.target_pyramid, "target_pyramid"))
+        object.__setattr__(self, "disparities", _as_tuple(self.disparities, "disparities"))
+        if isinstance(self.reprojected, Tensor) or len(self.reprojected) == 0:
+            raise TypeError("reprojected must be a non-empty sequence (one per source frame) of per-scale sequences")
+        object.__setattr__(
+            self, "reprojected", tuple(_as_tuple(r, f"reprojected[{i}]") for i, r in enumerate(self.reprojected))
+        )
+        scales = len(self.target_pyramid)
+        if len(self.disparities) != scales:
+            raise ValueError(f"disparities has {len(self.disparities)} scales but target_pyramid has {scales}")
+        b, _, h, w = check_shape(self.target_pyramid[0], "target_pyramid[0]", ("B", 3, "H", "W"))
+        for s in range(scales):
+            _, _, h_s, w_s = check_shape(self.target_pyramid[s], f"target_pyramid[{s}]", (b, 3, "h", "w"))
+            check_shape(self.disparities[s], f"disparities[{s}]", (b, 1, h_s, w_s))
+        for i, per_scale in enumerate(self.reprojected):
+            if len(per_scale) != scales:
+                raise ValueError(f"reprojected[{i}] has {len(per_scale)} scales but target_pyramid has {scales}")
+            for s, image in enumerate(per_scale):
+                check_shape(image, f"reprojected[{i}][{s}]", (b, 3, h, w))
+
+    @property
+    def num_scales(self) -> int:
+        return len(self.target_pyramid)
+
+    @property
+    def num_sources(self) -> int:
+        return len(self.reprojected)
+
+
+@dataclass(frozen=True)
+class MainLossBreakdown:
+    """The main loss L and its terms.
+
+    Every term is its *weighted* contribution averaged over scales, so
+    ``total = reprojection + disparity_smoothness + transform_constraint + transform_smoothness``
+    (the transform terms are ``None`` when the lighting modules are off).
+    """
+
+    total: Tensor
+    per_scale: tuple[Tensor, ...]
+    reprojection: Tensor
+    disparity_smoothness: Tensor
+    transform_constraint: Tensor | None = None
+    transform_smoothness: Tensor | None = None
+
+    def scalars(self, prefix: str = "loss") -> dict[str, float]:
+        """Detached floats for logging, e.g. ``{"loss/total": ..., "loss/scale_0": ...}``."""
+        out = {f"{prefix}/total": float(self.total.detach())}
+        out.update({f"{prefix}/scale_{s}": float(v.detach()) for s, v in enumerate(self.per_scale)})
+        for name in ("reprojection", "disparity_smoothness", "transform_constraint", "transform_smoothness"):
+            value = getattr(self, name)
+            if value is not None:
+                out[f"{prefix}/{name}"] = float(value.detach())
+        return out
+
+
+@dataclass(frozen=True)
+class PositionLossBreakdown:
+    """The optical-flow loss L0 and its weighted terms (``total = registration + flow_smoothness``)."""
+
+    total: Tensor
+    per_scale: tuple[Tensor, ...]
+    registration: Tensor
+    flow_smoothness: Tensor
+
+    def scalars(self, prefix: str = "loss_position") -> dict[str, float]:
+        """Detached floats for logging."""
+        out = {f"{prefix}/total": float(self.total.detach())}
+        out.update({f"{prefix}/scale_{s}": float(v.detach()) for s, v in enumerate(self.per_scale)})
+        out[f"{prefix}/registration"] = float(self.registration.detach())
+        out[f"{prefix}/flow_smoothness"] = float(self.flow_smoothness.detach())
+        return out
+
+
+def _mean(values: Sequence[Tensor]) -> Tensor:
+    return torch.stack(list(values)).mean()
+
+
+def _disparity_smoothness(reprojection: ReprojectionTerms, scale: int) -> Tensor:
+    """S(d_s / mean(d_s); color(0, s)) / 2^s."""
+    disp = normalise_disparity(reprojection.disparities[scale])
+    return edge_aware_smoothness(disp, reprojection.target_pyramid[scale]) / (2**scale)
+
+
+def _check_lighting(lighting: Sequence[LightingTerms], scales: int, sources: int | None) -> None:
+    if isinstance(lighting, LightingTerms) or len(lighting) == 0:
+        raise TypeError("lighting must be a non-empty sequence of LightingTerms, one per source frame")
+    if sources is not None and len(lighting) != sources:
+        raise ValueError(f"{len(lighting)} LightingTerms for {sources} reprojected source frames")
+    for i, terms in enumerate(lighting):
+        if not isinstance(terms, LightingTerms):
+            raise TypeError(f"lighting[{i}] must be LightingTerms, got {type(terms).__name__}")
+        if terms.num_scales != scales:
+            raise ValueError(f"lighting[{i}] has {terms.num_scales} scales, expected {scales}")
+
+
+def main_loss(
+    reprojection: ReprojectionTerms,
+    lighting: Sequence[LightingTerms],
+    weights: LossWeights = LossWeights(),
+) -> MainLossBreakdown:
+    """The main loss L of EndoDAC (trains depth, pose, intrinsics and the appearance-flow network).
+
+    For each scale s, averaging over the source frames f (the reference's "1/2 sum_f"):
+
+    ``L_s = <pe(Î_f^s, R_f^s)>_{M_f}
+    + w_tc <mean_c |R_f^s - sg(W_f^0)|>_{M_f}
+    + w_ts S_b(A_f^s; I_0, sg(W_f^s), M_f)
+    + w_d S(d_s / mean(d_s); color(0, s)) / 2^s``
+
+    and ``L = mean_s L_s``. The refined target R is not detached: the appearance-flow network
+    learns through it. ``lighting[i]`` belongs to ``reprojection.reprojected[i]``.
+
+    Args:
+        reprojection: target pyramid, disparities and depth/pose reconstructions.
+        lighting: one :class:`LightingTerms` per source frame.
+        weights: loss weights (EndoDAC defaults).
+
+    Returns:
+        :class:`MainLossBreakdown`.
+    """
+    scales = reprojection.num_scales
+    _check_lighting(lighting, scales, reprojection.num_sources)
+    if lighting[0].occlusion_mask.shape[2:] != reprojection.target_pyramid[0].shape[2:]:
+        raise ValueError("lighting terms and target_pyramid[0] must have the same resolution")
+    target = reprojection.target_pyramid[0]
+    per_scale, rep, tc, ts, ds = [], [], [], [], []
+    for s in range(scales):
+        rep_f, tc_f, ts_f = [], [], []
+        for reprojected, terms in zip(reprojection.reprojected, lighting):
+            mask = terms.occlusion_mask.detach()
+            refined = terms.refined[s]
+            rep_f.append(masked_mean(photometric_error(reprojected[s], refined, weights.ssim_alpha), mask))
+            constraint = (refined - terms.registration[0].detach()).abs().mean(1, keepdim=True)
+            tc_f.append(masked_mean(constraint, mask))
+            ts_f.append(
+                appearance_flow_smoothness(terms.appearance_flow[s], target, terms.registration[s].detach(), mask)
+            )
+        rep.append(_mean(rep_f))
+        tc.append(weights.transform_constraint * _mean(tc_f))
+        ts.append(weights.transform_smoothness * _mean(ts_f))
+        ds.append(weights.disparity_smoothness * _disparity_smoothness(reprojection, s))
+        per_scale.append(rep[-1] + tc[-1] + ts[-1] + ds[-1])
+    return MainLossBreakdown(
+        total=_mean(per_scale),
+        per_scale=tuple(per_scale),
+        reprojection=_mean(rep),
+        disparity_smoothness=_mean(ds),
+        transform_constraint=_mean(tc),
+        transform_smoothness=_mean(ts),
+    )
+
+
+def main_loss_without_lighting(
+    reprojection: ReprojectionTerms, weights: LossWeights = LossWeights()
+) -> MainLossBreakdown:
+    """The main loss with the lighting modules off: plain photometric loss plus smoothness.
+
+    ``L_s = mean_f mean_pixels pe(Î_f^s, I_0) + w_d S(d_s / mean(d_s); color(0, s)) / 2^s`` and
+    ``L = mean_s L_s``; no occlusion mask, no auto-masking, no per-pixel minimum.
+
+    Args:
+        reprojection: target pyramid, disparities and depth/pose reconstructions.
+        weights: loss weights; only ``ssim_alpha`` and ``disparity_smoothness`` are used.
+
+    Returns:
+        :class:`MainLossBreakdown` with the transform terms ``None``.
+    """
+    target = reprojection.target_pyramid[0]
+    per_scale, rep, ds = [], [], []
+    for s in range(reprojection.num_scales):
+        rep.append(
+            _mean([photometric_error(r[s], target, weights.ssim_alpha).mean() for r in reprojection.reprojected])
+        )
+        ds.append(weights.disparity_smoothness * _disparity_smoothness(reprojection, s))
+        per_scale.append(rep[-1] + ds[-1])
+    return MainLossBreakdown(
+        total=_mean(per_scale), per_scale=tuple(per_scale), reprojection=_mean(rep), disparity_smoothness=_mean(ds)
+    )
+
+
+def position_loss(
+    target_pyramid: Sequence[Tensor],
+    lighting: Sequence[LightingTerms],
+    weights: LossWeights = LossWeights(),
+) -> PositionLossBreakdown:
+    """The optical-flow ("position") loss L0 (trains only the optical-flow network).
+
+    For each scale s, averaging over the source frames f:
+    ``L0_s = <pe(W_f^s, sg(R_f^s))>_{M_f} + w_p S(F_f^s; color(0, s)) / 2^s`` and
+    ``L0 = mean_s L0_s``. The flow smoothness uses the raw flow (no normalisation).
+
+    Args:
+        target_pyramid: color(0, s), (B, 3, H/2^s, W/2^s), one per scale.
+        lighting: one :class:`LightingTerms` per source frame.
+        weights: loss weights; ``ssim_alpha`` and ``position_smoothness`` are used.
+
+    Returns:
+        :class:`PositionLossBreakdown`.
+    """
+    pyramid = _as_tuple(target_pyramid, "target_pyramid")
+    scales = len(pyramid)
+    _check_lighting(lighting, scales, None)
+    per_scale, reg, fs = [], [], []
+    for s in range(scales):
+        reg_f, fs_f = [], []
+        for terms in lighting:
+            mask = terms.occlusion_mask.detach()
+            error = photometric_error(terms.registration[s], terms.refined[s].detach(), weights.ssim_alpha)
+            reg_f.append(masked_mean(error, mask))
+            fs_f.append(edge_aware_smoothness(terms.flow[s], pyramid[s]) / (2**s))
+        reg.append(_mean(reg_f))
+        fs.append(weights.position_smoothness * _mean(fs_f))
+        per_scale.append(reg[-1] + fs[-1])
+    return PositionLossBreakdown(
+        total=_mean(per_scale), per_scale=tuple(per_scale), registration=_mean(reg), flow_smoothness=_mean(fs)
+    )
