@@ -1,0 +1,49 @@
+"""dvlora: DV-LoRA and ConvNeck adapters (EndoDAC, MICCAI 2024) as a PEFT method.
+
+``import dvlora`` registers the method with PEFT; then ``peft.get_peft_model(vit, dvlora.DVLoraConfig())``,
+``save_pretrained``, ``PeftModel.from_pretrained``, ``merge_and_unload``, named adapters and
+``disable_adapter()`` work as for PEFT's own methods. Import dvlora before loading a DV-LoRA
+checkpoint: PEFT has no plugin discovery.
+"""
+
+from __future__ import annotations
+
+from .backbone import ViTBackbone, find_vit_backbone, require_vit_backbone
+from .config import PHASES, DVLoraConfig, DVLoraPeftType, default_conv_neck_layers
+from .convneck import ConvNeck, ConvNeckLayer, ConvNeckResidual, add_neck_residuals, attach_conv_necks
+from .layer import DVLoraLayer, DVLoraTunerLayer, Linear
+from .model import DVLoraModel
+from .phase import PhaseScheduler, check_optimizer, get_phase, set_phase
+from .registry import register_peft_method
+
+__version__ = "0.1.0"
+
+#: The PEFT prefix of every DV-LoRA tensor (``dvlora_A``, ``dvlora_B``, ``dvlora_u``, ``dvlora_v``, ``dvlora_neck``).
+PREFIX = DVLoraModel.prefix
+
+register_peft_method(DVLoraPeftType.DVLORA, DVLoraConfig, DVLoraModel, PREFIX)
+
+__all__ = [
+    "PHASES",
+    "PREFIX",
+    "ConvNeck",
+    "ConvNeckLayer",
+    "ConvNeckResidual",
+    "DVLoraConfig",
+    "DVLoraLayer",
+    "DVLoraModel",
+    "DVLoraPeftType",
+    "DVLoraTunerLayer",
+    "Linear",
+    "PhaseScheduler",
+    "ViTBackbone",
+    "add_neck_residuals",
+    "attach_conv_necks",
+    "check_optimizer",
+    "default_conv_neck_layers",
+    "find_vit_backbone",
+    "get_phase",
+    "register_peft_method",
+    "require_vit_backbone",
+    "set_phase",
+]

@@ -1,0 +1,213 @@
+"""DV-LoRA layers: the adapted ``nn.Linear``.
+
+Paper eq. 2: ``x_out = W x_in + Λv B Λu A x_in`` (times ``alpha / r``). A and B are the LoRA factors,
+u and v trainable vectors, Λ their diagonal matrices.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import Any, Optional
+
+import torch
+import torch.nn.functional as F
+from peft.tuners.tuners_utils import BaseTunerLayer, check_adapters_to_merge
+from torch import nn
+
+#: Per-adapter tensors of a DV-LoRA linear layer; every one carries the method prefix ``dvlora_``.
+LINEAR_ADAPTER_NAMES: tuple[str, ...] = ("dvlora_A", "dvlora_B", "dvlora_u", "dvlora_v")
+#: The tensors that train in each phase.
+PHASE_TRAINABLE: dict[str, tuple[str, ...]] = {"lora": ("dvlora_A", "dvlora_B"), "vector": ("dvlora_u", "dvlora_v")}
+
+
+class DVLoraTunerLayer(BaseTunerLayer):
+    """Common base of every DV-LoRA tuner layer (the adapted linear layers and the ConvNeck holders).
+
+    PEFT's ``set_adapter`` / ``delete_adapter`` / trainability helpers visit modules of the tuner's
+    ``tuner_layer_cls``; both kinds of layer derive from this class so both are visited.
+    """
+
+
+def _kaiming_uniform_vector(length: int, device: Optional[torch.device] = None) -> torch.Tensor:
+    """A vector drawn like the reference's ``kaiming_uniform_(a=sqrt(5))`` on a (length, 1) tensor.
+
+    With fan_in = 1 that is U(-1, 1).
+    """
+    tensor = torch.empty(length, 1, device=device)
+    nn.init.kaiming_uniform_(tensor, a=math.sqrt(5))
+    return tensor.view(length)
+
+
+class DVLoraLayer(DVLoraTunerLayer):
+    """The DV-LoRA state of one adapted linear layer, keyed by adapter name."""
+
+    adapter_layer_names: tuple[str, ...] = LINEAR_ADAPTER_NAMES
+    other_param_names: tuple[str, ...] = ("r", "lora_alpha", "scaling", "dvlora_dropout")
+
+    def __init__(self, base_layer: nn.Module, **kwargs: Any) -> None:
+        self.base_layer = base_layer
+        self.r: dict[str, int] = {}
+        self.lora_alpha: dict[str, float] = {}
+        self.scaling: dict[str, float] = {}
+        self.dvlora_dropout = nn.ModuleDict({})
+        self.dvlora_A = nn.ParameterDict({})
+        self.dvlora_B = nn.ParameterDict({})
+        self.dvlora_u = nn.ParameterDict({})
+        self.dvlora_v = nn.ParameterDict({})
+        self._disable_adapters = False
+        self.merged_adapters: list[str] = []
+        # Instance-owned: PEFT re-applies it after set_adapter / enable_adapters, which is how a phase survives
+        # `disable_adapter()` and adapter switching.
+        self.frozen_peft_weight_names: dict[str, tuple[str, ...]] = {}
+        base = self.get_base_layer()
+        if not isinstance(base, nn.Linear):
+            raise TypeError(
+                f"DV-LoRA supports torch.nn.Linear only, got {type(base).__name__}. Point target_modules at nn.Linear "
+                "layers."
+            )
+        self.in_features = base.in_features
+        self.out_features = base.out_features
+        self.kwargs = kwargs
+
+    def update_layer(
+        self,
+        adapter_name: str,
+        r: int,
+        lora_alpha: float,
+        lora_dropout: float = 0.0,
+        init_weights: bool = True,
+        inference_mode: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        """Create (or re-create) the tensors of ``adapter_name`` on this layer."""
+        if r <= 0:
+            raise ValueError(f"`r` should be a positive integer value but the value passed is {r}")
+        self.r[adapter_name] = r
+        self.lora_alpha[adapter_name] = lora_alpha
+        self.scaling[adapter_name] = float(lora_alpha) / r
+        self.dvlora_dropout[adapter_name] = nn.Dropout(p=lora_dropout) if lora_dropout > 0.0 else nn.Identity()
+        self.dvlora_A[adapter_name] = nn.Parameter(torch.empty(r, self.in_features))
+        self.dvlora_B[adapter_name] = nn.Parameter(torch.empty(self.out_features, r))
+        self.dvlora_u[adapter_name] = nn.Parameter(torch.empty(r))
+        self.dvlora_v[adapter_name] = nn.Parameter(torch.empty(self.out_features))
+        self.reset_dvlora_parameters(adapter_name, init_weights)
+        self._move_adapter_to_device_of_base_layer(adapter_name)
+        self.set_adapter(self.active_adapters, inference_mode=inference_mode)
+
+    def reset_dvlora_parameters(self, adapter_name: str, init_weights: bool = True) -> None:
+        """Initialise as the reference: A Kaiming-uniform, B zeros, u and v Kaiming-uniform on (n, 1), i.e. U(-1, 1).
+
+        With ``init_weights=False`` B is random too, so the adapter is not the identity (for tests).
+        """
+        if adapter_name not in self.dvlora_A:
+            return
+        with torch.no_grad():
+            nn.init.kaiming_uniform_(self.dvlora_A[adapter_name], a=math.sqrt(5))
+            if init_weights:
+                nn.init.zeros_(self.dvlora_B[adapter_name])
+            else:
+                nn.init.kaiming_uniform_(self.dvlora_B[adapter_name], a=math.sqrt(5))
+            self.dvlora_u[adapter_name].copy_(_kaiming_uniform_vector(self.r[adapter_name]))
+            self.dvlora_v[adapter_name].copy_(_kaiming_uniform_vector(self.out_features))
+
+    def folded_factors(self, adapter_name: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return ``(A', B') = (Λu A, (alpha/r) Λv B)``: (r, in) and (out, r).
+
+        The diagonal scalings are folded into the thin factors (r·in + out·r products) instead of
+        multiplying the (tokens × out) activations, which is what keeps the training step as cheap as
+        plain LoRA. They are rebuilt on every call so gradients reach u and v.
+        """
+        A = self.dvlora_A[adapter_name]
+        B = self.dvlora_B[adapter_name]
+        u = self.dvlora_u[adapter_name]
+        v = self.dvlora_v[adapter_name]
+        return A * u.unsqueeze(1), B * (v * self.scaling[adapter_name]).unsqueeze(1)
+
+    def get_delta_weight(self, adapter: str) -> torch.Tensor:
+        """ΔW = (alpha/r) Λv B Λu A, shape (out, in), in the adapter dtype."""
+        A = self.dvlora_A[adapter]
+        dtype = A.dtype
+        # bf16/fp16 matmuls are slow (and less exact) on CPU: compute in fp32 and cast back, as PEFT does.
+        cast_to_fp32 = A.device.type == "cpu" and dtype in (torch.float16, torch.bfloat16)
+        A_eff, B_eff = self.folded_factors(adapter)
+        if cast_to_fp32:
+            A_eff, B_eff = A_eff.float(), B_eff.float()
+        delta = B_eff @ A_eff
+        return delta.to(dtype) if cast_to_fp32 else delta
+
+
+class Linear(nn.Module, DVLoraLayer):
+    """An ``nn.Linear`` with DV-LoRA adapters: ``y = W x + b + Σ_active (alpha/r) Λv B Λu A dropout(x)``."""
+
+    def __init__(
+        self,
+        base_layer: nn.Module,
+        adapter_name: str,
+        r: int = 4,
+        lora_alpha: float = 4,
+        lora_dropout: float = 0.0,
+        init_weights: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__()
+        DVLoraLayer.__init__(self, base_layer, **kwargs)
+        self._active_adapter = adapter_name
+        self.update_layer(adapter_name, r, lora_alpha, lora_dropout=lora_dropout, init_weights=init_weights)
+
+    def merge(self, safe_merge: bool = False, adapter_names: Optional[list[str]] = None) -> None:
+        """Add the deltas of ``adapter_names`` (default: the active adapters) into the base weight."""
+        adapter_names = check_adapters_to_merge(self, adapter_names)
+        if not adapter_names:
+            return
+        base = self.get_base_layer()
+        for name in adapter_names:
+            if name not in self.dvlora_A:
+                continue
+            delta = self.get_delta_weight(name).to(base.weight.dtype)
+            if safe_merge:
+                merged = base.weight.data.clone() + delta
+                if not torch.isfinite(merged).all():
+                    raise ValueError(f"NaNs detected in the merged weights. The adapter {name} seems to be broken")
+                base.weight.data = merged
+            else:
+                base.weight.data += delta
+            self.merged_adapters.append(name)
+
+    def unmerge(self) -> None:
+        """Subtract the merged deltas again, last merged first."""
+        if not self.merged:
+            warnings.warn("Already unmerged. Nothing to do.")
+            return
+        base = self.get_base_layer()
+        while self.merged_adapters:
+            name = self.merged_adapters.pop()
+            if name in self.dvlora_A:
+                base.weight.data -= self.get_delta_weight(name).to(base.weight.dtype)
+
+    def forward(self, x: torch.Tensor, *args: Any, **kwargs: Any) -> torch.Tensor:
+        previous_dtype = x.dtype
+        if self.disable_adapters:
+            if self.merged:
+                self.unmerge()
+            return self.base_layer(x, *args, **kwargs)
+        if self.merged:
+            return self.base_layer(x, *args, **kwargs)
+        result = self.base_layer(x, *args, **kwargs)
+        for name in self.active_adapters:
+            if name not in self.dvlora_A:
+                continue
+            A_eff, B_eff = self.folded_factors(name)
+            x_in = self._cast_input_dtype(x, A_eff.dtype)
+            hidden = F.linear(self.dvlora_dropout[name](x_in), A_eff)
+            result = result + F.linear(hidden, B_eff)
+        return result.to(previous_dtype)
+
+    def supports_lora_conversion(self, adapter_name: str = "default") -> bool:
+        return True
+
+    def _get_additive_delta(self, adapter_name: str = "default") -> torch.Tensor:
+        return self.get_delta_weight(adapter_name)
+
+    def __repr__(self) -> str:
+        return "dvlora." + super().__repr__()
