@@ -1,1 +1,37 @@
 """Networks of the EndoDAC recipe: DepthNet, Pose-Intrinsics net, lighting modules."""
+
+from __future__ import annotations
+
+from endodac_recipe.models.checkpoints import (
+    CheckpointMismatchError,
+    depth_anything_state_dict,
+    load_depth_anything,
+)
+from endodac_recipe.models.depth_net import (
+    ENCODERS,
+    BackboneFeatures,
+    DepthNet,
+    DepthNetConfig,
+    EncoderSpec,
+    MultiScaleOutput,
+    ZeroShotOutput,
+    build_depth_net,
+    default_layer_indices,
+    dinov2_interpolate_pos_embed,
+)
+
+__all__ = [
+    "ENCODERS",
+    "BackboneFeatures",
+    "CheckpointMismatchError",
+    "DepthNet",
+    "DepthNetConfig",
+    "EncoderSpec",
+    "MultiScaleOutput",
+    "ZeroShotOutput",
+    "build_depth_net",
+    "default_layer_indices",
+    "depth_anything_state_dict",
+    "dinov2_interpolate_pos_embed",
+    "load_depth_anything",
+]
