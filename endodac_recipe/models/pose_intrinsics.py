@@ -1,0 +1,280 @@
+"""Pose-Intrinsics net: ego-motion and camera intrinsics from two frames with one shared encoder.
+
+Paper §2 ("Pose-Intrinsics Net"): a ResNet encoder takes two adjacent colour images and two
+separate decoders output the 6-DoF relative pose and the intrinsics. Architecture as EndoDAC's
+``PoseDecoder`` and ``IntrinsicsHead`` (``data_eval_spec.md`` §5.5):
+
+- encoder: timm ``resnet18`` on the 6-channel stack [source, target], images in [0, 1] with no
+  normalisation; the last feature map is (B, 512, H/32, W/32).
+- pose decoder: squeeze 1x1 512->256, ReLU, 3x3 256->256, ReLU, 3x3 256->256 (its pre-ReLU
+  output is the intermediate feature), ReLU, 1x1 256->12; spatial mean times 0.001; the first 6
+  values give axis-angle and translation (the other 6 are unused, as in the reference).
+- intrinsics decoder, on the global average of the intermediate feature:
+  ``(fx, fy) = (softplus(conv_f(g)) + 0.5) (W, H)``, ``(cx, cy) = (conv_c(g) + 0.5) (W, H)``,
+  both 1x1 convolutions without bias.
+
+The encoder loader here is shared with the lighting networks (:mod:`.lighting`).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import timm
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from timm.models import adapt_input_conv
+from torch import Tensor
+
+from endodac_recipe.geometry import (
+    check_shape,
+    intrinsics_matrix,
+    invert_intrinsics,
+    transformation_from_parameters,
+)
+
+__all__ = [
+    "IntrinsicsDecoder",
+    "PoseDecoder",
+    "PoseDecoderOutput",
+    "PoseIntrinsicsNet",
+    "PoseIntrinsicsOutput",
+    "RESNET18_CHANNELS",
+    "build_resnet18_encoder",
+    "load_resnet18_weights",
+]
+
+RESNET18_CHANNELS: tuple[int, ...] = (64, 64, 128, 256, 512)
+"""Channels of the five ResNet-18 feature maps, at strides 2, 4, 8, 16, 32."""
+
+POSE_SCALE = 0.001
+"""Output scaling of the pose decoder (EndoDAC and AF-SfMLearner; monodepth2 uses 0.01)."""
+
+_CLASSIFIER_KEYS = ("fc.weight", "fc.bias")
+
+
+def build_resnet18_encoder(in_chans: int = 6, weights: str | os.PathLike[str] | None = None) -> nn.Module:
+    """A timm ResNet-18 returning its five feature maps, random or loaded from a local file.
+
+    Random initialisation follows the reference's torchvision ResNet (Kaiming-normal convs,
+    BatchNorm weight 1), so timm's ``zero_init_last`` is off. Nothing is ever downloaded.
+
+    Args:
+        in_chans: input channels (6 for two stacked RGB frames).
+        weights: optional path to an ImageNet ResNet-18 state dict; see :func:`load_resnet18_weights`.
+
+    Returns:
+        Module mapping (B, in_chans, H, W) to a list of five maps with :data:`RESNET18_CHANNELS`
+        channels at H/2, H/4, H/8, H/16, H/32.
+    """
+    encoder = timm.create_model(
+        "resnet18", pretrained=False, in_chans=in_chans, features_only=True, zero_init_last=False
+    )
+    if weights is not None:
+        load_resnet18_weights(encoder, weights, in_chans=in_chans)
+    return encoder
+
+
+def _read_state_dict(path: Path) -> Mapping[str, Tensor]:
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            state = load_file(str(path), device="cpu")
+        else:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # any unreadable file gets the same clear message
+        raise ValueError(
+            f"could not read ResNet-18 weights from {path} ({type(err).__name__}: {err}); expected a "
+            f"state dict saved with torch.save or a .safetensors file"
+        ) from err
+    if not isinstance(state, Mapping) or not all(
+        isinstance(k, str) and isinstance(v, Tensor) for k, v in state.items()
+    ):
+        raise ValueError(
+            f"{path} does not hold a state dict (a mapping of parameter names to tensors), got "
+            f"{type(state).__name__}; save the encoder with torch.save(model.state_dict(), path)"
+        )
+    return state
+
+
+def load_resnet18_weights(encoder: nn.Module, path: str | os.PathLike[str], in_chans: int = 6) -> None:
+    """Load an ImageNet ResNet-18 state dict into a multi-frame encoder, strictly.
+
+    The file may use the timm or the torchvision layout (they name ResNet-18 parameters
+    identically) and may be a pickle (``torch.load(weights_only=True)``) or ``.safetensors``.
+    The classifier ``fc.*`` is dropped. A 3-channel ``conv1.weight`` is tiled to ``in_chans``
+    channels and scaled by ``3 / in_chans`` (divided by 2 for two frames, as the reference);
+    a file that already has ``in_chans`` channels is loaded as is.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        ValueError: unreadable file, not a state dict, or keys / shapes that do not match
+            ResNet-18 (the message lists the missing and unexpected keys).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"encoder weights file not found: {path}")
+    state = {k: v for k, v in _read_state_dict(path).items() if k not in _CLASSIFIER_KEYS}
+    conv1 = state.get("conv1.weight")
+    if conv1 is not None:
+        if conv1.ndim != 4 or conv1.shape[1] not in (3, in_chans):
+            raise ValueError(
+                f"{path}: conv1.weight has shape {tuple(conv1.shape)}; expected 3 input channels "
+                f"(an ImageNet model) or {in_chans}"
+            )
+        state["conv1.weight"] = adapt_input_conv(in_chans, conv1)
+    expected = encoder.state_dict()
+    # old torchvision files predate BatchNorm's counter; load_state_dict fills it in
+    missing = sorted(k for k in expected if k not in state and not k.endswith("num_batches_tracked"))
+    unexpected = sorted(k for k in state if k not in expected)
+    mismatched = sorted(
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in state
+        if k in expected and state[k].shape != expected[k].shape
+    )
+    if missing or unexpected or mismatched:
+        raise ValueError(
+            f"{path} is not a ResNet-18 state dict: "
+            f"{len(missing)} missing keys {missing[:8]}, {len(unexpected)} unexpected keys "
+            f"{unexpected[:8]}, {len(mismatched)} shape mismatches {mismatched[:8]}"
+        )
+    encoder.load_state_dict(state, strict=True)
+
+
+@dataclass(frozen=True)
+class PoseDecoderOutput:
+    """Output of :class:`PoseDecoder`."""
+
+    axisangle: Tensor
+    """(B, 1, 3) axis-angle, radians."""
+    translation: Tensor
+    """(B, 1, 3) translation, network depth units."""
+    intermediate: Tensor
+    """(B, 256, H/32, W/32) pre-ReLU output of the second 3x3 conv, input of the intrinsics decoder."""
+
+
+class PoseDecoder(nn.Module):
+    """Pose decoder of EndoDAC / AF-SfMLearner (monodepth2 design, one input feature map)."""
+
+    def __init__(self, in_channels: int = RESNET18_CHANNELS[-1], num_frames: int = 2) -> None:
+        super().__init__()
+        self.num_frames = num_frames
+        self.squeeze = nn.Conv2d(in_channels, 256, 1)
+        self.conv0 = nn.Conv2d(256, 256, 3, padding=1)
+        self.conv1 = nn.Conv2d(256, 256, 3, padding=1)
+        # the reference predicts poses for two frames and uses only the first
+        self.conv2 = nn.Conv2d(256, 6 * num_frames, 1)
+
+    def forward(self, feature: Tensor) -> PoseDecoderOutput:
+        """(B, C, h, w) last encoder feature -> :class:`PoseDecoderOutput`."""
+        check_shape(feature, "feature", ("B", self.squeeze.in_channels, "h", "w"))
+        x = F.relu(self.squeeze(feature))
+        x = F.relu(self.conv0(x))
+        intermediate = self.conv1(x)
+        out = self.conv2(F.relu(intermediate)).mean(dim=(2, 3))
+        out = POSE_SCALE * out.view(-1, self.num_frames, 1, 6)[:, 0]  # (B, 1, 6)
+        return PoseDecoderOutput(axisangle=out[..., :3], translation=out[..., 3:], intermediate=intermediate)
+
+
+class IntrinsicsDecoder(nn.Module):
+    """Intrinsics head of EndoDAC: focal lengths and principal point from the pose feature."""
+
+    def __init__(self, in_channels: int = 256) -> None:
+        super().__init__()
+        self.focal = nn.Conv2d(in_channels, 2, 1, bias=False)
+        self.offset = nn.Conv2d(in_channels, 2, 1, bias=False)
+
+    def forward(self, feature: Tensor, height: int, width: int) -> Tensor:
+        """Predict K for images of ``height`` x ``width`` pixels.
+
+        Args:
+            feature: (B, 256, h, w) intermediate pose feature.
+            height, width: the image resolution K is for (the training resolution).
+
+        Returns:
+            (B, 4, 4) float32 intrinsics.
+        """
+        check_shape(feature, "feature", ("B", self.focal.in_channels, "h", "w"))
+        if height < 1 or width < 1:
+            raise ValueError(f"height and width must be positive, got {height}x{width}")
+        # pixel-scale values need float32 even when the caller runs under reduced-precision autocast
+        with torch.autocast(device_type=feature.device.type, enabled=False):
+            pooled = feature.float().mean(dim=(2, 3), keepdim=True)
+            size = pooled.new_tensor([width, height])
+            focal = (F.softplus(self.focal(pooled).flatten(1)) + 0.5) * size
+            principal = (self.offset(pooled).flatten(1) + 0.5) * size
+            return intrinsics_matrix(focal, principal)
+
+
+@dataclass(frozen=True)
+class PoseIntrinsicsOutput:
+    """Output of :class:`PoseIntrinsicsNet` for the pair [source, target]."""
+
+    axisangle: Tensor
+    """(B, 1, 3) axis-angle, radians."""
+    translation: Tensor
+    """(B, 1, 3) translation, network depth units."""
+    T: Tensor
+    """(B, 4, 4) ``cam_T_cam(target -> source)`` = T(t) R(w), the transform to warp the source with."""
+    K: Tensor
+    """(B, 4, 4) predicted intrinsics at the input resolution, pixels."""
+    inv_K: Tensor
+    """(B, 4, 4) their inverse."""
+
+    @property
+    def focal(self) -> Tensor:
+        """(B, 2) ``(fx, fy)`` in pixels."""
+        return torch.stack([self.K[:, 0, 0], self.K[:, 1, 1]], dim=-1)
+
+    @property
+    def principal_point(self) -> Tensor:
+        """(B, 2) ``(cx, cy)`` in pixels."""
+        return torch.stack([self.K[:, 0, 2], self.K[:, 1, 2]], dim=-1)
+
+
+class PoseIntrinsicsNet(nn.Module):
+    """Shared ResNet-18 encoder with a pose decoder and an intrinsics decoder (paper §2).
+
+    Args:
+        encoder_weights: optional local ImageNet ResNet-18 state dict for the encoder (see
+            :func:`load_resnet18_weights`); random initialisation otherwise.
+    """
+
+    def __init__(self, encoder_weights: str | os.PathLike[str] | None = None) -> None:
+        super().__init__()
+        self.encoder = build_resnet18_encoder(in_chans=6, weights=encoder_weights)
+        self.pose_decoder = PoseDecoder(RESNET18_CHANNELS[-1])
+        self.intrinsics_decoder = IntrinsicsDecoder(256)
+
+    def forward(self, source: Tensor, target: Tensor) -> PoseIntrinsicsOutput:
+        """Relative pose and intrinsics for one source frame.
+
+        The input order is [source, target] for both neighbours, with no inversion (EndoDAC,
+        spec §4.2 and §7).
+
+        Args:
+            source: (B, 3, H, W) source frame f in [0, 1] (colour-augmented in training).
+            target: (B, 3, H, W) target frame 0.
+
+        Returns:
+            :class:`PoseIntrinsicsOutput`; K is for (H, W).
+        """
+        b, _, h, w = check_shape(source, "source", ("B", 3, "H", "W"))
+        check_shape(target, "target", (b, 3, h, w))
+        features = self.encoder(torch.cat([source, target], dim=1))
+        pose = self.pose_decoder(features[-1])
+        K = self.intrinsics_decoder(pose.intermediate, height=h, width=w)
+        with torch.autocast(device_type=source.device.type, enabled=False):
+            axisangle, translation = pose.axisangle.float(), pose.translation.float()
+            return PoseIntrinsicsOutput(
+                axisangle=axisangle,
+                translation=translation,
+                T=transformation_from_parameters(axisangle, translation),
+                K=K,
+                inv_K=invert_intrinsics(K),
+            )
