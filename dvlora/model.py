@@ -130,7 +130,8 @@ class DVLoraModel(BaseTuner):
         wrong = [f"{name} ({type(base).__name__})" for name, base in matched if not isinstance(base, nn.Linear)]
         if wrong:
             raise TypeError(
-                f"Target module {_list_names(wrong)} is not supported: DV-LoRA adapts torch.nn.Linear layers only. "
+                f"Target module {', '.join(wrong[:_SHOW])}{' ...' if len(wrong) > _SHOW else ''} is not supported: "
+                "DV-LoRA adapts torch.nn.Linear layers only. "
                 "Narrow target_modules to linear layers."
             )
 

@@ -1,0 +1,419 @@
+"""DV-LoRA as a PEFT method: formula, identity at step 0, counts, save/load, merge, adapters, errors."""
+
+from __future__ import annotations
+
+import copy
+import importlib
+import json
+import math
+import warnings
+
+import pytest
+import torch
+from peft import PeftModel, get_peft_model, get_peft_model_state_dict, inject_adapter_in_model, set_peft_model_state_dict
+from safetensors.torch import load_file
+from torch import nn
+
+import dvlora
+from dvlora import DVLoraConfig
+from vit_builders import create_timm, dino_layout, hf_dinov2, output_tensor, tiny_timm_vit
+
+NO_NECK = {"conv_neck_layers": []}
+
+
+class TwoLinear(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.lin0 = nn.Linear(10, 20)
+        self.act = nn.ReLU()
+        self.lin1 = nn.Linear(20, 6)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.lin1(self.act(self.lin0(x)))
+
+
+def _rand_adapter(layer: dvlora.Linear, name: str = "default", seed: int = 0) -> None:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for attr in dvlora.layer.LINEAR_ADAPTER_NAMES:
+            p = getattr(layer, attr)[name]
+            p.copy_(torch.randn(p.shape, generator=g))
+
+
+# --------------------------------------------------------------------------------------------- formula
+def test_formula_and_gradients_match_independent_computation() -> None:
+    torch.manual_seed(0)
+    model = get_peft_model(TwoLinear(), DVLoraConfig(r=3, lora_alpha=5, target_modules=["lin0"], **NO_NECK))
+    layer = model.base_model.model.lin0
+    assert isinstance(layer, dvlora.Linear)
+    _rand_adapter(layer)
+    x = torch.randn(7, 10)
+    y = layer(x)
+    y.square().sum().backward()
+
+    # Independent: float64, explicit diagonal matrices, paper eq. 2 with alpha / r.
+    W = layer.base_layer.weight.detach().double()
+    b = layer.base_layer.bias.detach().double()
+    A, B, u, v = (getattr(layer, n)["default"].detach().double().requires_grad_() for n in dvlora.layer.LINEAR_ADAPTER_NAMES)
+    xd = x.double()
+    ref = xd @ W.T + b + (5 / 3) * (xd @ (torch.diag(v) @ B @ torch.diag(u) @ A).T)
+    ref.square().sum().backward()
+    assert (y.double() - ref).abs().max().item() <= 1e-6 * max(1.0, ref.abs().max().item())
+    for name, ref_param in zip(dvlora.layer.LINEAR_ADAPTER_NAMES, (A, B, u, v)):
+        grad = getattr(layer, name)["default"].grad.double()
+        err = (grad - ref_param.grad).abs().max().item() / ref_param.grad.abs().max().item()
+        assert err <= 1e-5, f"gradient of {name} differs by {err:.2e} (relative)"
+    delta = layer.get_delta_weight("default").double()
+    assert torch.allclose(delta, (5 / 3) * torch.diag(v) @ B @ torch.diag(u) @ A, atol=1e-5)
+
+
+def test_initialisation_as_reference() -> None:
+    torch.manual_seed(0)
+    layer = get_peft_model(nn.Sequential(nn.Linear(300, 500)), DVLoraConfig(target_modules=["0"], **NO_NECK)).base_model.model[0]
+    A, B, u, v = (getattr(layer, n)["default"] for n in dvlora.layer.LINEAR_ADAPTER_NAMES)
+    assert torch.count_nonzero(B) == 0
+    bound = 1 / math.sqrt(300)  # kaiming_uniform(a=sqrt(5)) on (r, in)
+    assert A.abs().max() <= bound and A.abs().max() > 0.8 * bound
+    for vec in (u, v):  # U(-1, 1): random, not ones
+        assert vec.abs().max() <= 1 and not torch.allclose(vec, torch.ones_like(vec))
+    assert v.abs().max() > 0.9 and v.min() < 0 < v.max()
+
+
+# --------------------------------------------------------------------------------------- step-0 identity
+STEP0_MODELS = {
+    "vit_small_patch14_dinov2": lambda: create_timm("vit_small_patch14_dinov2", img_size=112),
+    "vit_small_patch14_reg4_dinov2": lambda: create_timm("vit_small_patch14_reg4_dinov2", img_size=112),
+    "vit_base_patch16_224": lambda: create_timm("vit_base_patch16_224", img_size=112),
+    "deit_tiny_patch16_224": lambda: create_timm("deit_tiny_patch16_224", img_size=112),
+    "hf_dinov2": lambda: hf_dinov2(),
+    "dinov2_layout": lambda: dino_layout(),
+}
+
+
+@pytest.mark.parametrize("name", list(STEP0_MODELS))
+def test_step0_output_equals_base(name: str) -> None:
+    base = STEP0_MODELS[name]()
+    x = torch.randn(2, 3, 112, 112)
+    with torch.no_grad():
+        expected = output_tensor(base(x))
+    model = get_peft_model(base, DVLoraConfig())  # default targets; ConvNeck on by default
+    with torch.no_grad():
+        got = output_tensor(model(x))
+    assert torch.equal(got, expected)
+    cfg = model.peft_config["default"]
+    assert cfg.conv_neck_layers and all(isinstance(i, int) for i in cfg.conv_neck_layers)
+    adapted = [n for n, m in model.named_modules() if isinstance(m, dvlora.Linear)]
+    assert adapted and all(n.endswith(("mlp.fc1", "mlp.fc2")) for n in adapted)
+    depth = len(dvlora.find_vit_backbone(base).blocks)
+    assert len(adapted) == 2 * depth
+
+
+# ---------------------------------------------------------------------------------- parameter counts
+def test_trainable_count_vit_b14_in_each_phase() -> None:
+    vit = create_timm("vit_base_patch14_dinov2", img_size=56)
+    shapes = [(m.out_features, m.in_features) for n, m in vit.named_modules() if n.endswith(("mlp.fc1", "mlp.fc2"))]
+    assert len(shapes) == 24
+    r = 4
+    ab = sum(r * i + o * r for o, i in shapes)
+    uv = sum(r + o for o, i in shapes)
+    model = get_peft_model(vit, DVLoraConfig(r=r, target_modules=["fc1", "fc2"], **NO_NECK))
+
+    def trainable() -> int:
+        return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+    counts = {"all": trainable()}
+    dvlora.set_phase(model, "lora")
+    counts["lora"] = trainable()
+    dvlora.set_phase(model, "vector")
+    counts["vector"] = trainable()
+    expected = {"all": ab + uv, "lora": ab, "vector": uv}
+    assert counts == expected, f"trainable counts {counts} != from shapes {expected}"
+    assert expected["lora"] == 368_640 and expected["vector"] == 46_176  # EndoDAC's table (spec §5.6)
+
+
+# -------------------------------------------------------------------------------------- save / load
+def test_save_load_roundtrip_and_file_contents(tmp_path) -> None:
+    model = get_peft_model(tiny_timm_vit(), DVLoraConfig(init_weights=False))
+    x = torch.randn(1, 3, 56, 70)
+    with torch.no_grad():
+        expected = model(x)
+    model.save_pretrained(tmp_path)
+    config = json.loads((tmp_path / "adapter_config.json").read_text())
+    assert config["peft_type"] == "DVLORA" and config["r"] == 4
+    tensors = load_file(tmp_path / "adapter_model.safetensors")
+    assert tensors and all(".dvlora_" in k for k in tensors), [k for k in tensors if ".dvlora_" not in k]
+    n_linear = sum(isinstance(m, dvlora.Linear) for m in model.modules())
+    assert sum(k.endswith(("dvlora_A", "dvlora_B", "dvlora_u", "dvlora_v")) for k in tensors) == 4 * n_linear
+    assert not any(".default" in k for k in tensors)
+
+    loaded = PeftModel.from_pretrained(tiny_timm_vit(), tmp_path)
+    with torch.no_grad():
+        assert torch.equal(loaded(x), expected)
+    assert not any(p.requires_grad for p in loaded.parameters())
+    trainable = PeftModel.from_pretrained(tiny_timm_vit(), tmp_path, is_trainable=True)
+    names = {n for n, p in trainable.named_parameters() if p.requires_grad}
+    assert names and all(".dvlora_" in n for n in names)
+
+
+def test_loading_into_other_shapes_names_layer_and_shapes(tmp_path) -> None:
+    get_peft_model(tiny_timm_vit(dim=64), DVLoraConfig(**NO_NECK)).save_pretrained(tmp_path)
+    with pytest.raises(ValueError, match=r"blocks\.0\.mlp\.fc1.*\(4, 64\).*\(4, 32\)"):
+        PeftModel.from_pretrained(tiny_timm_vit(dim=32), tmp_path)
+
+
+def test_inject_adapter_in_model_and_state_dict_roundtrip() -> None:
+    cfg = DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, **NO_NECK)
+    torch.manual_seed(0)
+    base = TwoLinear()
+    copy_of_base = copy.deepcopy(base)
+    torch.manual_seed(1)
+    src = inject_adapter_in_model(cfg, base)
+    state = get_peft_model_state_dict(src)
+    assert set(state) == {f"lin{i}.dvlora_{t}" for i in (0, 1) for t in "ABuv"}
+    torch.manual_seed(2)
+    dst = inject_adapter_in_model(DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, **NO_NECK), copy_of_base)
+    x = torch.randn(3, 10)
+    assert not torch.allclose(dst(x), src(x))
+    result = set_peft_model_state_dict(dst, state)
+    assert not result.unexpected_keys
+    assert torch.equal(dst(x), src(x))
+
+
+# ---------------------------------------------------------------------------------- merge / adapters
+def test_merge_unmerge_and_safe_merge() -> None:
+    model = get_peft_model(TwoLinear(), DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, **NO_NECK))
+    x = torch.randn(5, 10)
+    base_weights = {n: m.weight.detach().clone() for n, m in model.base_model.model.named_modules() if isinstance(m, nn.Linear)}
+    expected = model(x)
+    model.merge_adapter()
+    assert (model(x) - expected).abs().max() <= 1e-5
+    model.unmerge_adapter()
+    for name, weight in base_weights.items():
+        assert (model.base_model.model.get_submodule(name).weight - weight).abs().max() <= 1e-6
+    merged = copy.deepcopy(model).merge_and_unload()
+    assert isinstance(merged.lin0, nn.Linear) and not hasattr(merged, "peft_config")
+    assert (merged(x) - expected).abs().max() <= 1e-5
+
+    with torch.no_grad():
+        model.base_model.model.lin0.dvlora_B["default"][0, 0] = float("nan")
+    before = model.base_model.model.lin0.base_layer.weight.detach().clone()
+    with pytest.raises(ValueError, match="NaNs detected in the merged weights"):
+        model.merge_adapter(safe_merge=True)
+    assert torch.equal(model.base_model.model.lin0.base_layer.weight, before)
+    assert not model.base_model.model.lin0.merged
+
+
+def test_named_adapters_switch_disable_and_delete() -> None:
+    torch.manual_seed(0)
+    base = TwoLinear()
+    x = torch.randn(4, 10)
+    base_out = base(x).detach()
+    model = get_peft_model(base, DVLoraConfig(target_modules=["lin0"], init_weights=False, **NO_NECK))
+    out_a = model(x).detach()
+    model.add_adapter("b", DVLoraConfig(target_modules=["lin1"], init_weights=False, **NO_NECK))
+    assert torch.equal(model(x), out_a)  # added adapter is inactive
+    assert not any(p.requires_grad for n, p in model.named_parameters() if n.endswith(".b"))
+    model.set_adapter("b")
+    out_b = model(x).detach()
+    assert not torch.allclose(out_b, out_a) and not torch.allclose(out_b, base_out)
+    # independent: lin1 adapted by b only
+    lin1 = model.base_model.model.lin1
+    h = torch.relu(model.base_model.model.lin0.base_layer(x))
+    A, B, u, v = (getattr(lin1, n)["b"] for n in dvlora.layer.LINEAR_ADAPTER_NAMES)
+    assert torch.allclose(out_b, lin1.base_layer(h) + h @ (torch.diag(v) @ B @ torch.diag(u) @ A).T, atol=1e-5)
+    with model.disable_adapter():
+        assert torch.equal(model(x), base_out)
+    model.set_adapter("default")
+    assert torch.equal(model(x), out_a)
+    model.delete_adapter("b")
+    assert "b" not in model.peft_config and "b" not in model.base_model.model.lin1.dvlora_A
+    with pytest.raises(ValueError, match="does not exist"):
+        model.delete_adapter("b")
+
+
+def test_unload_restores_base_modules() -> None:
+    torch.manual_seed(0)
+    base = TwoLinear()
+    x = torch.randn(2, 10)
+    base_out = base(x).detach()
+    model = get_peft_model(base, DVLoraConfig(target_modules=["lin0"], init_weights=False, **NO_NECK))
+    plain = model.unload()
+    assert type(plain.lin0) is nn.Linear
+    assert torch.equal(plain(x), base_out)
+
+
+def test_layers_to_transform_restricts_blocks() -> None:
+    model = get_peft_model(tiny_timm_vit(depth=4), DVLoraConfig(layers_to_transform=[1, 3], **NO_NECK))
+    adapted = sorted(n for n, m in model.named_modules() if isinstance(m, dvlora.Linear))
+    assert [n.split("blocks.")[1].split(".")[0] for n in adapted] == ["1", "1", "3", "3"]
+    model = get_peft_model(tiny_timm_vit(depth=4), DVLoraConfig(target_modules=["fc1"], layers_to_transform=[2], **NO_NECK))
+    assert [n for n, m in model.named_modules() if isinstance(m, dvlora.Linear)] == ["base_model.model.blocks.2.mlp.fc1"]
+
+
+# ------------------------------------------------------------------------------------------- phases
+def _snapshot(model: nn.Module) -> dict[str, torch.Tensor]:
+    return {n: p.detach().clone() for n, p in model.named_parameters() if ".dvlora_" in n}
+
+
+def _changed(before: dict[str, torch.Tensor], after: dict[str, torch.Tensor], kind: str) -> list[bool]:
+    return [not torch.equal(before[n], after[n]) for n in before if f".dvlora_{kind}." in n]
+
+
+def test_phase_schedule_with_one_adamw_built_before_the_loop() -> None:
+    torch.manual_seed(0)
+    model = get_peft_model(tiny_timm_vit(dim=32, depth=2), DVLoraConfig(warmup_steps=3, **NO_NECK))
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2, weight_decay=0.1)
+    scheduler = dvlora.PhaseScheduler(model, optimizer=optimizer)
+    assert scheduler.warmup_steps == 3 and scheduler.phase == "lora" and dvlora.get_phase(model) == "lora"
+    x = torch.randn(2, 3, 28, 42)
+    phases = []
+    for step in range(7):
+        before = _snapshot(model)
+        loss = model(x).square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        after = _snapshot(model)
+        phases.append(scheduler.phase)
+        if step < 3:
+            assert all(_changed(before, after, "A")) or step == 0  # B is 0 at step 0, so A gets no gradient
+            assert all(_changed(before, after, "B")), f"step {step}: B must train"
+            assert not any(_changed(before, after, "u") + _changed(before, after, "v")), f"step {step}: u, v moved"
+        else:
+            assert not any(_changed(before, after, "A") + _changed(before, after, "B")), f"step {step}: A, B moved"
+            assert all(_changed(before, after, "u") + _changed(before, after, "v")), f"step {step}: u, v must train"
+        scheduler.step()
+    assert phases == ["lora"] * 3 + ["vector"] * 4
+    assert scheduler.state_dict() == {"num_steps": 7, "warmup_steps": 3, "phase": "vector"}
+
+
+def test_phase_survives_disable_adapter_and_restores_from_state() -> None:
+    model = get_peft_model(tiny_timm_vit(dim=32, depth=2), DVLoraConfig(warmup_steps=2, **NO_NECK))
+    scheduler = dvlora.PhaseScheduler(model)
+    with model.disable_adapter():
+        pass
+    layer = model.base_model.model.blocks[0].mlp.fc1
+    assert layer.dvlora_A["default"].requires_grad and not layer.dvlora_u["default"].requires_grad
+    other = dvlora.PhaseScheduler(model)
+    other.load_state_dict({"num_steps": 5, "warmup_steps": 2, "phase": "vector"})
+    assert dvlora.get_phase(model) == "vector"
+    assert not layer.dvlora_A["default"].requires_grad and layer.dvlora_v["default"].requires_grad
+
+
+def test_optimizer_built_after_freezing_is_refused() -> None:
+    model = get_peft_model(tiny_timm_vit(dim=32, depth=2), DVLoraConfig(**NO_NECK))
+    dvlora.set_phase(model, "lora")
+    late = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad])
+    with pytest.raises(ValueError, match="optimiser does not hold"):
+        dvlora.PhaseScheduler(model, optimizer=late)
+
+
+def test_modules_to_save_train_in_both_phases() -> None:
+    model = get_peft_model(TwoLinear(), DVLoraConfig(target_modules=["lin0"], modules_to_save=["lin1"], **NO_NECK))
+    for phase in dvlora.PHASES:
+        dvlora.set_phase(model, phase)
+        trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+        assert any("lin1.modules_to_save" in n for n in trainable)
+        wanted = {"lora": ("A", "B"), "vector": ("u", "v")}[phase]
+        assert {n.split(".dvlora_")[1][0] for n in trainable if ".dvlora_" in n} == set(wanted)
+
+
+# ------------------------------------------------------------------------------------ dtypes
+def test_bf16_and_autocast_give_finite_gradients() -> None:
+    x = torch.randn(2, 3, 28, 28)
+    model = get_peft_model(tiny_timm_vit(dim=32, depth=2).to(torch.bfloat16), DVLoraConfig(init_weights=False))
+    out = model(x.to(torch.bfloat16))
+    assert out.dtype == torch.bfloat16
+    out.float().square().mean().backward()
+    grads = [p.grad for n, p in model.named_parameters() if p.requires_grad]
+    assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+
+    model = get_peft_model(tiny_timm_vit(dim=32, depth=2), DVLoraConfig(init_weights=False))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(x)
+    out.float().square().mean().backward()
+    grads = [p.grad for n, p in model.named_parameters() if p.requires_grad]
+    assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+
+
+# -------------------------------------------------------------------------------------- bad input
+def test_no_target_matched_lists_linear_layers() -> None:
+    with pytest.raises(ValueError, match=r"matched no module.*lin0.*lin1"):
+        get_peft_model(TwoLinear(), DVLoraConfig(target_modules=["nonexistent"], **NO_NECK))
+
+
+def test_default_targets_without_vit_say_what_to_do() -> None:
+    with pytest.raises(ValueError, match=r"target_modules=\[\.\.\.\].*lin0"):
+        get_peft_model(TwoLinear(), DVLoraConfig(**NO_NECK))
+
+
+@pytest.mark.parametrize("r", [0, -2, 1.5])
+def test_bad_rank(r) -> None:
+    with pytest.raises(ValueError, match="r must be a positive integer"):
+        DVLoraConfig(r=r)
+
+
+def test_target_that_is_not_linear() -> None:
+    vit = tiny_timm_vit()
+    before = copy.deepcopy(vit.state_dict())
+    with pytest.raises(TypeError, match=r"patch_embed\.proj \(Conv2d\) is not supported"):
+        get_peft_model(vit, DVLoraConfig(target_modules=["patch_embed.proj", "fc1"], **NO_NECK))
+    assert vit.state_dict().keys() == before.keys()  # nothing was replaced
+
+
+def test_unknown_phase() -> None:
+    model = get_peft_model(TwoLinear(), DVLoraConfig(target_modules=["lin0"], **NO_NECK))
+    with pytest.raises(ValueError, match="Unknown DV-LoRA phase 'warmup'"):
+        dvlora.set_phase(model, "warmup")
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"lora_dropout": 1.0}, "lora_dropout"),
+        ({"warmup_steps": -1}, "warmup_steps"),
+        ({"bias": "some"}, "bias"),
+        ({"conv_neck_layers": [1, 1]}, "repeated"),
+        ({"conv_neck_kernel_size": 2}, "odd"),
+        ({"conv_neck_ratio": 0.0}, "conv_neck_ratio"),
+    ],
+)
+def test_config_validation(kwargs, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        DVLoraConfig(**kwargs)
+
+
+# ------------------------------------------------------------------------------------ registration
+def test_registration_is_idempotent_and_refuses_clashes() -> None:
+    from peft.mapping import PEFT_TYPE_TO_CONFIG_MAPPING, PEFT_TYPE_TO_PREFIX_MAPPING, PEFT_TYPE_TO_TUNER_MAPPING
+
+    importlib.reload(dvlora)  # importing again is harmless
+    assert PEFT_TYPE_TO_PREFIX_MAPPING["DVLORA"] == "dvlora_"
+    assert PEFT_TYPE_TO_CONFIG_MAPPING["DVLORA"].__qualname__ == "DVLoraConfig"
+
+    class OtherConfig:  # a different method under our name
+        pass
+
+    class OtherModel:
+        prefix = "other_"
+
+    with pytest.raises(ValueError, match="already has a method called 'DVLORA'"):
+        dvlora.register_peft_method("DVLORA", OtherConfig, type("DVLoraModel", (), {"prefix": "dvlora_"}), "dvlora_")
+    with pytest.raises(ValueError, match=r"prefix 'lora_' is already used by PEFT method 'LORA'"):
+        dvlora.register_peft_method("MYLORA", OtherConfig, type("M", (), {"prefix": "lora_"}), "lora_")
+    assert "MYLORA" not in PEFT_TYPE_TO_CONFIG_MAPPING and "MYLORA" not in PEFT_TYPE_TO_TUNER_MAPPING
+    with pytest.raises(ValueError, match="prefix"):
+        dvlora.register_peft_method("OTHER", OtherConfig, OtherModel, "mismatch_")
+
+
+def test_peft_type_roundtrips_through_config_file(tmp_path) -> None:
+    from peft import PeftConfig
+
+    cfg = DVLoraConfig(r=8, target_modules=["fc1"], warmup_steps=7, conv_neck_layers=[1])
+    cfg.save_pretrained(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        loaded = PeftConfig.from_pretrained(tmp_path)
+    assert isinstance(loaded, DVLoraConfig)
+    assert (loaded.r, loaded.lora_alpha, loaded.warmup_steps, loaded.conv_neck_layers) == (8, 8, 7, [1])
+    assert loaded.peft_type == dvlora.DVLoraPeftType.DVLORA and loaded.target_modules == {"fc1"}
