@@ -1,0 +1,282 @@
+"""AF-SfMLearner lighting modules: optical-flow ("position") and appearance-flow ("transform") nets.
+
+EndoDAC uses them "to compensate for the inconsistent lighting problem" (paper §2, after Shao et
+al.). Behaviour as ``data_eval_spec.md`` §4.3:
+
+- :class:`OpticalFlowNet`: ResNet-18 on two stacked frames and a U-Net decoder (channels
+  16, 32, 64, 128, 256, skips, bilinear x2 upsampling as EndoDAC) with a 3x3 convolution per
+  scale giving a 2-channel flow (row, column) in full-resolution pixels, no activation, weights
+  initialised from N(0, 1e-5) and bias 0 so the flow starts at ~0.
+- :class:`AppearanceFlowNet`: the same encoder type and decoder, a reflection-padded 3x3
+  convolution and tanh per scale giving a 3-channel appearance flow A in (-1, 1).
+- :func:`compute_lighting_terms`: registration W_f^s, occlusion mask M_f and refined target
+  R_f^s = clamp(I_0 + A_f^s M_f, 0, 1) for one source frame, as the losses consume them.
+
+Input sizes must be multiples of 32 (five stride-2 stages and their mirrored upsamplings) and at
+least 64 (the reflection padding of the stride-32 map needs 2x2).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from endodac_recipe.geometry import check_shape, flow_warp, occlusion_mask_from_flow
+from endodac_recipe.losses import LightingTerms
+from endodac_recipe.models.pose_intrinsics import RESNET18_CHANNELS, build_resnet18_encoder
+
+__all__ = [
+    "AppearanceFlowNet",
+    "AppearanceFlowOutput",
+    "DECODER_CHANNELS",
+    "OpticalFlowNet",
+    "OpticalFlowOutput",
+    "UNetDecoder",
+    "compute_lighting_terms",
+    "upsample_to",
+]
+
+DECODER_CHANNELS: tuple[int, ...] = (16, 32, 64, 128, 256)
+"""Decoder channels at strides 1, 2, 4, 8, 16 (monodepth2 / AF-SfMLearner)."""
+
+FLOW_INIT_STD = 1e-5
+
+
+def upsample_to(x: Tensor, height: int, width: int) -> Tensor:
+    """Bilinear resize (B, C, h, w) -> (B, C, height, width), ``align_corners=True`` as EndoDAC.
+
+    Values are not rescaled: a flow stays in the pixels it was predicted in, which the network
+    learns to be full-resolution pixels.
+    """
+    check_shape(x, "x", ("B", "C", "h", "w"))
+    if x.shape[2:] == (height, width):
+        return x
+    return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=True)
+
+
+def _check_pair_input(first: Tensor, second: Tensor, names: tuple[str, str]) -> tuple[int, int]:
+    b, _, h, w = check_shape(first, names[0], ("B", 3, "H", "W"))
+    check_shape(second, names[1], (b, 3, h, w))
+    # reflection padding of the stride-32 map needs it to be at least 2x2
+    if h % 32 or w % 32 or h < 64 or w < 64:
+        raise ValueError(
+            f"the lighting networks need a height and width divisible by 32 and at least 64, got "
+            f"{h}x{w}; choose e.g. {max(64, round(h / 32) * 32)}x{max(64, round(w / 32) * 32)}"
+        )
+    return h, w
+
+
+class _ConvBlock(nn.Module):
+    """Reflection-padded 3x3 convolution followed by ELU."""
+
+    def __init__(self, in_channels: int, out_channels: int) -> None:
+        super().__init__()
+        self.pad = nn.ReflectionPad2d(1)
+        self.conv = nn.Conv2d(in_channels, out_channels, 3)
+        self.act = nn.ELU(inplace=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.act(self.conv(self.pad(x)))
+
+
+class UNetDecoder(nn.Module):
+    """monodepth2-style U-Net decoder over the five ResNet feature maps.
+
+    At each level i = 4 .. 0: ConvBlock, bilinear x2 upsampling, concatenation with encoder
+    feature i - 1 (for i > 0), ConvBlock. The result at level i has ``decoder_channels[i]``
+    channels at stride 2^i.
+
+    Args:
+        encoder_channels: channels of the five encoder maps (strides 2 .. 32).
+        decoder_channels: channels at strides 1 .. 16.
+        num_scales: how many levels (from stride 1) to return.
+    """
+
+    def __init__(
+        self,
+        encoder_channels: Sequence[int] = RESNET18_CHANNELS,
+        decoder_channels: Sequence[int] = DECODER_CHANNELS,
+        num_scales: int = 4,
+    ) -> None:
+        super().__init__()
+        if len(encoder_channels) != 5 or len(decoder_channels) != 5:
+            raise ValueError("UNetDecoder needs five encoder and five decoder channel counts")
+        if not 1 <= num_scales <= 5:
+            raise ValueError(f"num_scales must be in 1..5, got {num_scales}")
+        self.encoder_channels = tuple(encoder_channels)
+        self.decoder_channels = tuple(decoder_channels)
+        self.num_scales = num_scales
+        self.reduce = nn.ModuleList()
+        self.fuse = nn.ModuleList()
+        for i in range(4, -1, -1):
+            in_channels = self.encoder_channels[-1] if i == 4 else self.decoder_channels[i + 1]
+            self.reduce.append(_ConvBlock(in_channels, self.decoder_channels[i]))
+            skip = self.encoder_channels[i - 1] if i > 0 else 0
+            self.fuse.append(_ConvBlock(self.decoder_channels[i] + skip, self.decoder_channels[i]))
+
+    def forward(self, features: Sequence[Tensor]) -> list[Tensor]:
+        """Five encoder maps -> ``num_scales`` decoder maps, index s at stride 2^s."""
+        if len(features) != 5:
+            raise ValueError(f"expected the five encoder feature maps, got {len(features)}")
+        outputs: dict[int, Tensor] = {}
+        x = features[-1]
+        for level, (reduce, fuse) in zip(range(4, -1, -1), zip(self.reduce, self.fuse)):
+            x = F.interpolate(reduce(x), scale_factor=2, mode="bilinear", align_corners=False)
+            if level > 0:
+                x = torch.cat([x, features[level - 1]], dim=1)
+            x = fuse(x)
+            if level < self.num_scales:
+                outputs[level] = x
+        return [outputs[s] for s in range(self.num_scales)]
+
+
+@dataclass(frozen=True)
+class OpticalFlowOutput:
+    """Optical flow per scale: ``flow[s]`` is (B, 2, H/2^s, W/2^s), channel 0 row, channel 1 column.
+
+    Values are offsets in full-resolution pixels at every scale (not rescaled on upsampling).
+    """
+
+    flow: tuple[Tensor, ...]
+
+    def full_resolution(self, height: int, width: int) -> tuple[Tensor, ...]:
+        """Every scale upsampled to (B, 2, height, width) with :func:`upsample_to`."""
+        return tuple(upsample_to(f, height, width) for f in self.flow)
+
+
+@dataclass(frozen=True)
+class AppearanceFlowOutput:
+    """Appearance flow per scale: ``appearance_flow[s]`` is (B, 3, H/2^s, W/2^s) in (-1, 1)."""
+
+    appearance_flow: tuple[Tensor, ...]
+
+    def full_resolution(self, height: int, width: int) -> tuple[Tensor, ...]:
+        """Every scale upsampled to (B, 3, height, width) with :func:`upsample_to`."""
+        return tuple(upsample_to(a, height, width) for a in self.appearance_flow)
+
+
+class OpticalFlowNet(nn.Module):
+    """The "position" network: dense optical flow between two frames.
+
+    Args:
+        encoder_weights: optional local ImageNet ResNet-18 state dict for the encoder.
+        num_scales: number of output scales (4 in EndoDAC).
+    """
+
+    def __init__(self, encoder_weights: str | os.PathLike[str] | None = None, num_scales: int = 4) -> None:
+        super().__init__()
+        self.encoder = build_resnet18_encoder(in_chans=6, weights=encoder_weights)
+        self.decoder = UNetDecoder(num_scales=num_scales)
+        self.heads = nn.ModuleList(
+            nn.Conv2d(DECODER_CHANNELS[s], 2, kernel_size=3, padding=1) for s in range(num_scales)
+        )
+        for head in self.heads:
+            # a near-zero initial flow: the registration starts as the unwarped source
+            nn.init.normal_(head.weight, mean=0.0, std=FLOW_INIT_STD)
+            nn.init.zeros_(head.bias)
+
+    def forward(self, source: Tensor, target: Tensor) -> OpticalFlowOutput:
+        """Flow on the target's pixel grid pointing into the source.
+
+        Sampling ``source`` at ``p + flow(p)`` (:func:`~endodac_recipe.geometry.flow_warp`)
+        aligns it with ``target``. The network input is [source, target].
+
+        Args:
+            source: (B, 3, H, W) image, H and W multiples of 32.
+            target: (B, 3, H, W) image.
+
+        Returns:
+            :class:`OpticalFlowOutput`.
+        """
+        _check_pair_input(source, target, ("source", "target"))
+        features = self.decoder(self.encoder(torch.cat([source, target], dim=1)))
+        return OpticalFlowOutput(flow=tuple(head(x) for head, x in zip(self.heads, features)))
+
+
+class AppearanceFlowNet(nn.Module):
+    """The "transform" network: per-pixel brightness change between a registration and the target.
+
+    Args:
+        encoder_weights: optional local ImageNet ResNet-18 state dict for the encoder.
+        num_scales: number of output scales (4 in EndoDAC).
+    """
+
+    def __init__(self, encoder_weights: str | os.PathLike[str] | None = None, num_scales: int = 4) -> None:
+        super().__init__()
+        self.encoder = build_resnet18_encoder(in_chans=6, weights=encoder_weights)
+        self.decoder = UNetDecoder(num_scales=num_scales)
+        self.heads = nn.ModuleList(
+            nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(DECODER_CHANNELS[s], 3, kernel_size=3))
+            for s in range(num_scales)
+        )
+
+    def forward(self, registration: Tensor, target: Tensor) -> AppearanceFlowOutput:
+        """Appearance flow from the network input [registration W_f^0, target I_0].
+
+        Args:
+            registration: (B, 3, H, W) source registered to the target, H and W multiples of 32.
+            target: (B, 3, H, W) un-augmented target.
+
+        Returns:
+            :class:`AppearanceFlowOutput`.
+        """
+        _check_pair_input(registration, target, ("registration", "target"))
+        features = self.decoder(self.encoder(torch.cat([registration, target], dim=1)))
+        return AppearanceFlowOutput(appearance_flow=tuple(torch.tanh(head(x)) for head, x in zip(self.heads, features)))
+
+
+def compute_lighting_terms(
+    position_net: OpticalFlowNet,
+    transform_net: AppearanceFlowNet,
+    target: Tensor,
+    source: Tensor,
+    target_aug: Tensor | None = None,
+    source_aug: Tensor | None = None,
+    occlusion_threshold: float = 0.95,
+) -> LightingTerms:
+    """Registration, occlusion mask and refined target for one source frame f (spec §4.3).
+
+    - Forward flow F_f = position_net([f_aug, 0_aug]); W_f^s = flow_warp(I_f, up(F_f^s)).
+    - Reverse flow position_net([0_aug, f_aug]) at scale 0, upsampled, forward-splatted:
+      M_f = occupancy > threshold, detached.
+    - A_f = transform_net([W_f^0, I_0]); R_f^s = clamp(I_0 + up(A_f^s) M_f, 0, 1).
+
+    Which networks get gradients is the caller's choice (``requires_grad`` / ``torch.no_grad``),
+    as in the reference's alternating scheme.
+
+    Args:
+        position_net: optical-flow network.
+        transform_net: appearance-flow network.
+        target: (B, 3, H, W) un-augmented target I_0 = color(0, 0).
+        source: (B, 3, H, W) un-augmented source I_f = color(f, 0).
+        target_aug, source_aug: colour-augmented versions for the flow network's input; the
+            un-augmented images are used when omitted.
+        occlusion_threshold: occupancy above which a pixel is visible (0.95).
+
+    Returns:
+        :class:`~endodac_recipe.losses.LightingTerms`.
+    """
+    b, _, h, w = check_shape(target, "target", ("B", 3, "H", "W"))
+    check_shape(source, "source", (b, 3, h, w))
+    target_in = target if target_aug is None else target_aug
+    source_in = source if source_aug is None else source_aug
+    forward = position_net(source_in, target_in)
+    with torch.no_grad():  # the mask is detached, so the reverse pass never needs a graph
+        reverse = position_net(target_in, source_in)
+    registration = tuple(flow_warp(source, f) for f in forward.full_resolution(h, w))
+    mask = occlusion_mask_from_flow(upsample_to(reverse.flow[0], h, w), occlusion_threshold).mask.detach()
+    appearance = transform_net(registration[0], target).full_resolution(h, w)
+    refined = tuple(torch.clamp(target + a * mask, 0.0, 1.0) for a in appearance)
+    return LightingTerms(
+        registration=registration,
+        appearance_flow=appearance,
+        refined=refined,
+        flow=forward.flow,
+        occlusion_mask=mask,
+    )
