@@ -321,6 +321,23 @@ def invert_intrinsics(K: Tensor) -> Tensor:
     return intrinsics_matrix(1.0 / focal, -principal / focal)
 
 
+def _check_image_and_map(
+    image: Tensor, image_name: str, per_pixel: Tensor, map_name: str, channels: int, hint: str
+) -> tuple[int, int, int]:
+    """Check an image (B, C, H, W) and a per-pixel map (B, channels, H, W) on the same grid."""
+    b, _, h, w = check_shape(image, image_name, ("B", "C", "H", "W"))
+    b_m, _, h_m, w_m = check_shape(per_pixel, map_name, ("B", channels, "H", "W"))
+    _check_same(image_name, b, map_name, b_m, "the batch size")
+    if (h, w) != (h_m, w_m):
+        raise ValueError(f"{image_name} is {h}x{w} but {map_name} is {h_m}x{w_m}; {hint}")
+    return b, h, w
+
+
+def _sample(image: Tensor, grid: Tensor) -> Tensor:
+    """Bilinear sampling with border padding in the align_corners=True convention."""
+    return F.grid_sample(image, grid.to(image.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+
+
 class WarpResult(NamedTuple):
     """Output of :func:`warp_image`."""
 
@@ -348,18 +365,13 @@ def warp_image(source: Tensor, depth: Tensor, K: Tensor, inv_K: Tensor, T: Tenso
     Returns:
         :class:`WarpResult` ``(image, valid)``.
     """
-    b, _, h, w = check_shape(source, "source", ("B", "C", "H", "W"))
-    b_d, _, h_d, w_d = check_shape(depth, "depth", ("B", 1, "H", "W"))
-    _check_same("source", b, "depth", b_d, "the batch size")
-    if (h, w) != (h_d, w_d):
-        raise ValueError(
-            f"source is {h}x{w} but depth is {h_d}x{w_d}; resize the depth (or the source) to the "
-            f"resolution K belongs to first"
-        )
+    b, h, w = _check_image_and_map(
+        source, "source", depth, "depth", 1, "resize the depth (or the source) to the resolution K belongs to first"
+    )
     points = backproject(depth, inv_K)
     pixels, z = _project_pixels(points, K, T, _EPS)
     grid = _normalise_pixels(pixels, h, w)
-    image = F.grid_sample(source, grid.to(source.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    image = _sample(source, grid)
     # a point computed to land exactly on the border pixel may be off by float error
     inside = (grid.abs() <= 1.0 + 1e-4).all(dim=-1) & (z.reshape(b, h, w) > _EPS)
     return WarpResult(image=image, valid=inside.unsqueeze(1).to(source.dtype))
@@ -386,18 +398,14 @@ def flow_warp(image: Tensor, flow: Tensor) -> Tensor:
     Returns:
         (B, C, H, W) ``out(p) = image(p + flow(p))``.
     """
-    b, _, h, w = check_shape(image, "image", ("B", "C", "H", "W"))
-    b_f, _, h_f, w_f = check_shape(flow, "flow", ("B", 2, "H", "W"))
-    _check_same("image", b, "flow", b_f, "the batch size")
-    if (h, w) != (h_f, w_f):
-        raise ValueError(
-            f"image is {h}x{w} but flow is {h_f}x{w_f}; upsample the flow to the image resolution "
-            f"first (its values are already full-resolution pixels)"
-        )
+    _, h, w = _check_image_and_map(
+        image, "image", flow, "flow", 2,
+        "upsample the flow to the image resolution first (its values are already full-resolution pixels)",
+    )
     _check_image_size(h, w)
     x, y = _flow_targets(flow)
     grid = torch.stack([2.0 * (x / (w - 1) - 0.5), 2.0 * (y / (h - 1) - 0.5)], dim=-1)
-    return F.grid_sample(image, grid.to(image.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    return _sample(image, grid)
 
 
 class OcclusionResult(NamedTuple):

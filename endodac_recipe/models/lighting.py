@@ -161,7 +161,20 @@ class AppearanceFlowOutput:
         return tuple(upsample_to(a, height, width) for a in self.appearance_flow)
 
 
-class OpticalFlowNet(nn.Module):
+class _PairUNet(nn.Module):
+    """ResNet-18 on two stacked frames followed by the U-Net decoder; subclasses add the heads."""
+
+    def __init__(self, encoder_weights: str | os.PathLike[str] | None, num_scales: int) -> None:
+        super().__init__()
+        self.encoder = build_resnet18_encoder(in_chans=6, weights=encoder_weights)
+        self.decoder = UNetDecoder(num_scales=num_scales)
+
+    def _decode(self, first: Tensor, second: Tensor, names: tuple[str, str]) -> list[Tensor]:
+        _check_pair_input(first, second, names)
+        return self.decoder(self.encoder(torch.cat([first, second], dim=1)))
+
+
+class OpticalFlowNet(_PairUNet):
     """The "position" network: dense optical flow between two frames.
 
     Args:
@@ -170,9 +183,7 @@ class OpticalFlowNet(nn.Module):
     """
 
     def __init__(self, encoder_weights: str | os.PathLike[str] | None = None, num_scales: int = 4) -> None:
-        super().__init__()
-        self.encoder = build_resnet18_encoder(in_chans=6, weights=encoder_weights)
-        self.decoder = UNetDecoder(num_scales=num_scales)
+        super().__init__(encoder_weights, num_scales)
         self.heads = nn.ModuleList(
             nn.Conv2d(DECODER_CHANNELS[s], 2, kernel_size=3, padding=1) for s in range(num_scales)
         )
@@ -194,12 +205,11 @@ class OpticalFlowNet(nn.Module):
         Returns:
             :class:`OpticalFlowOutput`.
         """
-        _check_pair_input(source, target, ("source", "target"))
-        features = self.decoder(self.encoder(torch.cat([source, target], dim=1)))
+        features = self._decode(source, target, ("source", "target"))
         return OpticalFlowOutput(flow=tuple(head(x) for head, x in zip(self.heads, features)))
 
 
-class AppearanceFlowNet(nn.Module):
+class AppearanceFlowNet(_PairUNet):
     """The "transform" network: per-pixel brightness change between a registration and the target.
 
     Args:
@@ -208,9 +218,7 @@ class AppearanceFlowNet(nn.Module):
     """
 
     def __init__(self, encoder_weights: str | os.PathLike[str] | None = None, num_scales: int = 4) -> None:
-        super().__init__()
-        self.encoder = build_resnet18_encoder(in_chans=6, weights=encoder_weights)
-        self.decoder = UNetDecoder(num_scales=num_scales)
+        super().__init__(encoder_weights, num_scales)
         self.heads = nn.ModuleList(
             nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(DECODER_CHANNELS[s], 3, kernel_size=3))
             for s in range(num_scales)
@@ -226,8 +234,7 @@ class AppearanceFlowNet(nn.Module):
         Returns:
             :class:`AppearanceFlowOutput`.
         """
-        _check_pair_input(registration, target, ("registration", "target"))
-        features = self.decoder(self.encoder(torch.cat([registration, target], dim=1)))
+        features = self._decode(registration, target, ("registration", "target"))
         return AppearanceFlowOutput(appearance_flow=tuple(torch.tanh(head(x)) for head, x in zip(self.heads, features)))
 
 
