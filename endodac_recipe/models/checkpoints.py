@@ -414,13 +414,31 @@ def load_depth_anything(
         def source(key: str) -> _Source:
             return (key,), _single
 
-    net = DepthNet(
+    net = _uninitialised_depth_net(
         DepthNetConfig(encoder=spec, version=version or "v1", layer_indices=layer_indices, **config)  # type: ignore[arg-type]
     )
     converted = _convert_strict(sd, net, source, name)
     if not any(k.startswith(_DECODER_PREFIX) for k in converted):
+        net.depth_head.reset_decoders()
         converted.update({k: v for k, v in net.state_dict().items() if k.startswith(_DECODER_PREFIX)})
     net.load_state_dict(converted, strict=True)
+    return net
+
+
+def _uninitialised_depth_net(config: DepthNetConfig) -> DepthNet:
+    """A DepthNet with allocated but uninitialised weights, for a strict load that overwrites them all.
+
+    Skipping the random init saves seconds for ViT-L; the loader then strictly fills every
+    persistent tensor, the decoders are re-initialised if the file lacks them, and the only
+    non-persistent buffers (the ImageNet constants) are refilled here.
+    """
+    with torch.device("meta"):
+        net = DepthNet(config)
+    net.to_empty(device="cpu")
+    constants = {n for n, _ in net.named_buffers()} - set(net.state_dict())
+    if constants != {"pixel_mean", "pixel_std"}:
+        raise RuntimeError(f"DepthNet has unexpected non-persistent buffers {sorted(constants)}; update the loader")
+    net.reset_constants()
     return net
 
 

@@ -271,8 +271,15 @@ class DepthNet(nn.Module):
         self.pretrained = build_dinov2_vit(spec)
         self.depth_head = DPTHead(spec.embed_dim, spec.features, spec.out_channels, patch_size=PATCH_SIZE)
         # Not persistent: constants, not weights, so checkpoints stay in the official layout.
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_mean", torch.empty(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.empty(1, 3, 1, 1), persistent=False)
+        self.reset_constants()
+
+    def reset_constants(self) -> None:
+        """(Re)fill the non-persistent ImageNet mean/std buffers (needed after ``to_empty``)."""
+        with torch.no_grad():
+            self.pixel_mean.copy_(torch.tensor(IMAGENET_MEAN, device=self.pixel_mean.device).view(1, 3, 1, 1))
+            self.pixel_std.copy_(torch.tensor(IMAGENET_STD, device=self.pixel_std.device).view(1, 3, 1, 1))
 
     @property
     def layer_indices(self) -> tuple[int, int, int, int]:

@@ -183,6 +183,17 @@ class DPTHead(nn.Module):
         self.conv_depth_3 = HeadDepth(features)
         self.conv_depth_4 = HeadDepth(features)
 
+    def decoders(self) -> tuple[HeadDepth, HeadDepth, HeadDepth, HeadDepth]:
+        """The four EndoDAC decoders, scale 0 (fed by ``path1``) first."""
+        return (self.conv_depth_1, self.conv_depth_2, self.conv_depth_3, self.conv_depth_4)
+
+    def reset_decoders(self) -> None:
+        """Re-initialise the four decoders (PyTorch's default conv init), e.g. after loading Depth Anything."""
+        for decoder in self.decoders():
+            for module in decoder.modules():
+                if isinstance(module, nn.Conv2d):
+                    module.reset_parameters()
+
     def fuse(self, tokens: Sequence[torch.Tensor], grid: tuple[int, int]) -> FusionPaths:
         """Reassemble four token maps and fuse them (frozen part of the decoder in EndoDAC).
 
@@ -224,5 +235,4 @@ class DPTHead(nn.Module):
 
     def multiscale(self, paths: FusionPaths) -> list[torch.Tensor]:
         """EndoDAC's four sigmoid disparities, scale 0 (from ``path1``) first: (B, 1, 2 h_k, 2 w_k) in (0, 1)."""
-        decoders = (self.conv_depth_1, self.conv_depth_2, self.conv_depth_3, self.conv_depth_4)
-        return [torch.sigmoid(dec(p)) for dec, p in zip(decoders, paths.finest_first())]
+        return [torch.sigmoid(dec(p)) for dec, p in zip(self.decoders(), paths.finest_first())]
