@@ -1,0 +1,152 @@
+"""Adapter overhead, measured side by side in one run (CPU by default).
+
+Training step of ViT-S/14 at 224×280, batch 2 (forward, loss, backward, AdamW step):
+  * frozen base with gradients to the input (the floor any adapter pays),
+  * PEFT LoRA r=4 on fc1/fc2 of every block,
+  * DV-LoRA r=4 on the same targets, in the "lora" phase and in the "vector" phase.
+Inference at 224×280:
+  * ViT-S/14 base vs merged DV-LoRA (no ConvNeck: the merged model has the base architecture),
+  * ViT-B/14 base vs merged DV-LoRA with ConvNeck at 4 blocks.
+
+Variants run interleaved (round robin) and the median per variant is reported, so slow drifts of
+the machine hit every variant alike. Targets: DV-LoRA ≤ 1.00× PEFT LoRA and ≤ 1.05× the frozen base;
+merged ≤ 1.01× base; merged + ConvNeck ≤ 1.05× base.
+
+    python benchmarks/adapter_overhead.py [--repeats 15] [--threads 2] [--device cpu]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import platform
+import statistics
+import time
+from typing import Callable
+
+import timm
+import torch
+from peft import LoraConfig, get_peft_model
+
+import dvlora
+
+HEIGHT, WIDTH, BATCH = 224, 280, 2
+
+
+def vit(name: str, device: torch.device) -> torch.nn.Module:
+    torch.manual_seed(0)
+    return timm.create_model(name, pretrained=False, dynamic_img_size=True).to(device)
+
+
+def train_step_fn(model: torch.nn.Module, x: torch.Tensor, input_grad: bool) -> Callable[[], None]:
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=1e-4) if params else None
+    model.train()
+
+    def step() -> None:
+        inp = x.detach().requires_grad_(input_grad)
+        loss = model.forward_features(inp).float().square().mean()
+        if optimizer is not None:
+            optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if optimizer is not None:
+            optimizer.step()
+
+    return step
+
+
+def infer_fn(model: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
+    model.eval()
+
+    def run() -> None:
+        with torch.inference_mode():
+            model.forward_features(x)
+
+    return run
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def measure(fns: dict[str, Callable[[], None]], repeats: int, warmup: int, device: torch.device) -> dict[str, float]:
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            sync(device)
+            start = time.perf_counter()
+            fn()
+            sync(device)
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    print(f"# adapter_overhead on {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+          f"{torch.get_num_threads()} threads, device {device}"
+          + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
+    x = torch.randn(BATCH, 3, HEIGHT, WIDTH, device=device)
+
+    frozen = vit("vit_small_patch14_dinov2", device).requires_grad_(False)
+    lora = get_peft_model(vit("vit_small_patch14_dinov2", device), LoraConfig(r=4, lora_alpha=4, target_modules=["fc1", "fc2"]))
+    dv_config = dict(r=4, target_modules=["fc1", "fc2"], conv_neck_layers=[])
+    dv_lora_phase = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**dv_config))
+    dv_vector_phase = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**dv_config))
+    train = {
+        "frozen base (input grad)": train_step_fn(frozen, x, input_grad=True),
+        "PEFT LoRA r=4": train_step_fn(lora, x, input_grad=False),
+        "DV-LoRA r=4, lora phase": None,
+        "DV-LoRA r=4, vector phase": None,
+    }
+    # The optimiser is built over every adapter tensor first (the documented rule), then the phase is set.
+    train["DV-LoRA r=4, lora phase"] = train_step_fn(dv_lora_phase, x, input_grad=False)
+    dvlora.set_phase(dv_lora_phase, "lora")
+    train["DV-LoRA r=4, vector phase"] = train_step_fn(dv_vector_phase, x, input_grad=False)
+    dvlora.set_phase(dv_vector_phase, "vector")
+    t = measure(train, args.repeats, args.warmup, device)
+    print(f"\nViT-S/14 training step, {HEIGHT}x{WIDTH}, batch {BATCH} (median of {args.repeats}):")
+    for name, value in t.items():
+        print(f"  {name:28s} {value * 1000:8.1f} ms")
+    for phase in ("lora", "vector"):
+        name = f"DV-LoRA r=4, {phase} phase"
+        print(f"  ratio {name} / PEFT LoRA     = {t[name] / t['PEFT LoRA r=4']:.3f}  (target <= 1.00)")
+        print(f"  ratio {name} / frozen base   = {t[name] / t['frozen base (input grad)']:.3f}  (target <= 1.05)")
+
+    base_s = vit("vit_small_patch14_dinov2", device)
+    merged_s = get_peft_model(copy.deepcopy(base_s), dvlora.DVLoraConfig(init_weights=False, **dv_config)).merge_and_unload()
+    base_b = vit("vit_base_patch14_dinov2", device)
+    merged_b = get_peft_model(
+        copy.deepcopy(base_b), dvlora.DVLoraConfig(r=4, init_weights=False, conv_neck_layers=[2, 5, 8, 11])
+    ).merge_and_unload()
+    infer = {
+        "ViT-S base": infer_fn(base_s, x),
+        "ViT-S merged DV-LoRA": infer_fn(merged_s, x),
+        "ViT-B base": infer_fn(base_b, x),
+        "ViT-B merged DV-LoRA + ConvNeck": infer_fn(merged_b, x),
+    }
+    t = measure(infer, args.repeats, args.warmup, device)
+    print(f"\nInference, {HEIGHT}x{WIDTH}, batch {BATCH} (median of {args.repeats}):")
+    for name, value in t.items():
+        print(f"  {name:32s} {value * 1000:8.1f} ms")
+    print(f"  ratio ViT-S merged / base            = {t['ViT-S merged DV-LoRA'] / t['ViT-S base']:.3f}  (target <= 1.01)")
+    print(
+        f"  ratio ViT-B merged + ConvNeck / base = {t['ViT-B merged DV-LoRA + ConvNeck'] / t['ViT-B base']:.3f}"
+        "  (target <= 1.05)"
+    )
+
+
+if __name__ == "__main__":
+    main()
