@@ -163,3 +163,14 @@ def test_input_shapes_are_checked(net: PoseIntrinsicsNet) -> None:
         net(torch.rand(1, 3, H, W), torch.rand(1, 3, H, W + 32))
     with pytest.raises(ValueError, match="source"):
         net(torch.rand(1, 6, H, W), torch.rand(1, 3, H, W))
+
+
+def test_encoder_sees_source_then_target(net: PoseIntrinsicsNet) -> None:
+    seen: list[torch.Tensor] = []
+    hook = net.encoder.register_forward_pre_hook(lambda m, args: seen.append(args[0].detach()))
+    try:
+        source, target = torch.rand(1, 3, H, W), torch.rand(1, 3, H, W)
+        net(source, target)
+    finally:
+        hook.remove()
+    torch.testing.assert_close(seen[0], torch.cat([source, target], dim=1))  # [f, 0], spec §4.2
