@@ -198,7 +198,7 @@ class DVLoraModel(BaseTuner):
                 active_adapters=self.active_adapters,
                 inference_mode=config.inference_mode,
             )
-            holder.set_training(adapter_name, block.training and not config.inference_mode)
+            holder.dvlora_neck[adapter_name].train(block.training and not config.inference_mode)
 
     def _create_and_replace(
         self,
