@@ -12,14 +12,17 @@ the offending argument. The conventions are the EndoDAC ones (``data_eval_spec.m
   median), not millimetres.
 - A dense 2-D flow (B, 2, H, W) stores the **row (y)** offset in channel 0 and the **column (x)**
   offset in channel 1, in full-resolution pixels.
+- Everything runs in at least float32, also under reduced-precision autocast: pixel coordinates
+  of a few hundred need more than bfloat16's 8 bits of mantissa (:func:`full_precision`).
 
 The reprojection is the paper's equation (3): ``z' p' = K R K^-1 z p + K t``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import NamedTuple
+import functools
+from collections.abc import Callable, Sequence
+from typing import NamedTuple, ParamSpec, TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -33,6 +36,7 @@ __all__ = [
     "check_shape",
     "disp_to_depth",
     "flow_warp",
+    "full_precision",
     "intrinsics_matrix",
     "invert_intrinsics",
     "occlusion_mask_from_flow",
@@ -44,6 +48,29 @@ __all__ = [
 ]
 
 _EPS = 1e-7
+_REDUCED = (torch.float16, torch.bfloat16)
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
+
+def full_precision(fn: Callable[_P, _R]) -> Callable[_P, _R]:
+    """Run ``fn`` with autocast off and its float16 / bfloat16 tensor arguments cast to float32.
+
+    float32 and float64 inputs are left as they are, so results are float32 or float64.
+    """
+
+    def upcast(value: object) -> object:
+        return value.float() if isinstance(value, Tensor) and value.dtype in _REDUCED else value
+
+    @functools.wraps(fn)
+    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        tensors = [a for a in (*args, *kwargs.values()) if isinstance(a, Tensor)]
+        device_type = tensors[0].device.type if tensors else "cpu"
+        with torch.autocast(device_type=device_type, enabled=False):
+            return fn(*(upcast(a) for a in args), **{k: upcast(v) for k, v in kwargs.items()})  # type: ignore[arg-type]
+
+    return wrapper
 
 
 def check_shape(tensor: Tensor, name: str, pattern: Sequence[str | int]) -> tuple[int, ...]:
@@ -137,6 +164,7 @@ def pixel_coordinates(
     return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)], dim=0)
 
 
+@full_precision
 def backproject(depth: Tensor, inv_K: Tensor) -> Tensor:
     """Lift every pixel to a 3-D camera point: ``X = z K^-1 [u, v, 1]^T`` (homogeneous).
 
@@ -175,6 +203,7 @@ def _normalise_pixels(pixels: Tensor, height: int, width: int) -> Tensor:
     return grid.reshape(pixels.shape[0], 2, height, width).permute(0, 2, 3, 1)
 
 
+@full_precision
 def project(
     points: Tensor, K: Tensor, T: Tensor, height: int, width: int, eps: float = _EPS
 ) -> Tensor:
@@ -233,6 +262,7 @@ def _homogeneous(rotation: Tensor) -> Tensor:
     return F.pad(rotation, (0, 1, 0, 1)) + corner
 
 
+@full_precision
 def axis_angle_to_matrix(axisangle: Tensor) -> Tensor:
     """Rodrigues' formula: rotation of angle ``|w|`` about axis ``w/|w|``, as a 4x4 matrix.
 
@@ -256,6 +286,7 @@ def axis_angle_to_matrix(axisangle: Tensor) -> Tensor:
     return _homogeneous(rotation)
 
 
+@full_precision
 def translation_matrix(translation: Tensor) -> Tensor:
     """(B, 3) or (B, 1, 3) translation -> (B, 4, 4) homogeneous translation matrix."""
     t = _as_batch_of_vectors(translation, "translation")
@@ -263,6 +294,7 @@ def translation_matrix(translation: Tensor) -> Tensor:
     return eye + F.pad(t.unsqueeze(-1), (3, 0, 0, 1))
 
 
+@full_precision
 def transformation_from_parameters(
     axisangle: Tensor, translation: Tensor, invert: bool = False
 ) -> Tensor:
@@ -287,6 +319,7 @@ def transformation_from_parameters(
     return translation_matrix(t) @ rotation
 
 
+@full_precision
 def intrinsics_matrix(focal: Tensor, principal: Tensor) -> Tensor:
     """Build 4x4 intrinsics from focal lengths and principal point, in pixels.
 
@@ -304,6 +337,7 @@ def intrinsics_matrix(focal: Tensor, principal: Tensor) -> Tensor:
     return _homogeneous(F.pad(top, (0, 0, 0, 1)) + F.pad(top.new_ones(1, 1), (2, 0, 2, 0)))
 
 
+@full_precision
 def invert_intrinsics(K: Tensor) -> Tensor:
     """Closed-form inverse of pinhole intrinsics (exact, and safe under reduced-precision autocast).
 
@@ -347,6 +381,7 @@ class WarpResult(NamedTuple):
     """(B, 1, H, W) 1 where the point lands inside the source image in front of the camera, else 0."""
 
 
+@full_precision
 def warp_image(source: Tensor, depth: Tensor, K: Tensor, inv_K: Tensor, T: Tensor) -> WarpResult:
     """Reconstruct the target from a source frame with target depth and the relative pose.
 
@@ -385,6 +420,7 @@ def _flow_targets(flow: Tensor) -> tuple[Tensor, Tensor]:
     return cols + flow[:, 1], rows + flow[:, 0]
 
 
+@full_precision
 def flow_warp(image: Tensor, flow: Tensor) -> Tensor:
     """Sample an image at ``p + flow(p)`` for every pixel p (the reference's "SpatialTransformer").
 
@@ -417,6 +453,7 @@ class OcclusionResult(NamedTuple):
     """(B, 1, H, W) summed bilinear weight that landed on each pixel."""
 
 
+@full_precision
 def occlusion_mask_from_flow(flow: Tensor, threshold: float = 0.95) -> OcclusionResult:
     """Occlusion mask by forward splatting (AF-SfMLearner ``get_occu_mask_backward``).
 

@@ -12,7 +12,8 @@ Composite losses (``data_eval_spec.md`` §4.4), on typed inputs:
 - :func:`position_loss`: the loss L0 of the optical-flow network.
 - :func:`main_loss_without_lighting`: L with the lighting modules off (``--lighting off``).
 
-Images are RGB in [0, 1]. A scale s of a pyramid has resolution (H / 2^s, W / 2^s); scale 0 is
+Images are RGB in [0, 1]; SSIM and the photometric error run in float32 even under autocast
+(C1 = 1e-4 is below bfloat16's resolution near 1). A scale s of a pyramid has resolution (H / 2^s, W / 2^s); scale 0 is
 the training resolution.
 """
 
@@ -25,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from endodac_recipe.geometry import check_shape
+from endodac_recipe.geometry import check_shape, full_precision
 
 __all__ = [
     "LightingTerms",
@@ -56,6 +57,7 @@ def _check_pair(a: Tensor, name_a: str, b: Tensor, name_b: str) -> None:
         raise ValueError(f"{name_a} {tuple(a.shape)} and {name_b} {tuple(b.shape)} must have the same shape")
 
 
+@full_precision
 def ssim_loss(x: Tensor, y: Tensor) -> Tensor:
     """Per-pixel SSIM dissimilarity ``clamp((1 - SSIM(x, y)) / 2, 0, 1)`` on 3x3 windows.
 
@@ -82,6 +84,7 @@ def ssim_loss(x: Tensor, y: Tensor) -> Tensor:
     return torch.clamp((1 - numerator / denominator) / 2, 0, 1)
 
 
+@full_precision
 def photometric_error(pred: Tensor, target: Tensor, alpha: float = 0.85) -> Tensor:
     """Per-pixel photometric error, the paper's L_p.
 

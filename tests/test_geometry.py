@@ -219,3 +219,18 @@ def test_shape_errors_name_the_argument() -> None:
         axis_angle_to_matrix([0.0, 0.0, 1.0])  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="dimension B"):
         check_shape(torch.zeros(2, 3, 3), "x", ("B", "B", 3))
+
+
+def test_geometry_runs_in_float32_under_reduced_precision_autocast() -> None:
+    K, inv_K = _camera(fx=300.0, fy=300.0, cx=159.5, cy=127.5)
+    h, w = 8, 320  # pixel coordinates up to 319: bfloat16 alone would round them to steps of 2
+    source = torch.rand(1, 3, h, w).to(torch.bfloat16)
+    depth = (torch.rand(1, 1, h, w) + 1).to(torch.bfloat16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        warped, valid = warp_image(source, depth, K, inv_K, torch.eye(4)[None])
+        shifted = flow_warp(source, torch.full((1, 2, h, w), 0.25, dtype=torch.bfloat16))
+    assert warped.dtype == torch.float32 and shifted.dtype == torch.float32
+    torch.testing.assert_close(warped, source.float(), atol=1e-4, rtol=0)
+    assert torch.all(valid == 1)
+    expected = flow_warp(source.float(), torch.full((1, 2, h, w), 0.25))
+    torch.testing.assert_close(shifted, expected)

@@ -220,3 +220,11 @@ def test_loss_inputs_are_validated() -> None:
         )
     with pytest.raises(ValueError, match="ssim_alpha"):
         LossWeights(ssim_alpha=1.5)
+
+
+def test_photometric_error_is_float32_under_autocast() -> None:
+    pred, target = torch.rand(1, 3, H, W), torch.rand(1, 3, H, W)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        error = photometric_error(pred.bfloat16(), target.bfloat16())
+    assert error.dtype == torch.float32
+    torch.testing.assert_close(error, photometric_error(pred.bfloat16().float(), target.bfloat16().float()))

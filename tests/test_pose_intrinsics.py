@@ -174,3 +174,12 @@ def test_encoder_sees_source_then_target(net: PoseIntrinsicsNet) -> None:
     finally:
         hook.remove()
     torch.testing.assert_close(seen[0], torch.cat([source, target], dim=1))  # [f, 0], spec §4.2
+
+
+def test_pose_and_intrinsics_are_float32_under_autocast(net: PoseIntrinsicsNet) -> None:
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = net(torch.rand(1, 3, H, W), torch.rand(1, 3, H, W))
+    for m in (out.T, out.K, out.inv_K, out.axisangle):
+        assert m.dtype == torch.float32
+    torch.testing.assert_close(out.K @ out.inv_K, torch.eye(4)[None], atol=1e-6, rtol=0)
+    assert 1.1 < (out.focal[0, 0] / W).item() < 1.3

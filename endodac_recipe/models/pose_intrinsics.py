@@ -269,12 +269,11 @@ class PoseIntrinsicsNet(nn.Module):
         features = self.encoder(torch.cat([source, target], dim=1))
         pose = self.pose_decoder(features[-1])
         K = self.intrinsics_decoder(pose.intermediate, height=h, width=w)
-        with torch.autocast(device_type=source.device.type, enabled=False):
-            axisangle, translation = pose.axisangle.float(), pose.translation.float()
-            return PoseIntrinsicsOutput(
-                axisangle=axisangle,
-                translation=translation,
-                T=transformation_from_parameters(axisangle, translation),
-                K=K,
-                inv_K=invert_intrinsics(K),
-            )
+        axisangle, translation = pose.axisangle.float(), pose.translation.float()
+        return PoseIntrinsicsOutput(
+            axisangle=axisangle,
+            translation=translation,
+            T=transformation_from_parameters(axisangle, translation),  # float32 under autocast too
+            K=K,
+            inv_K=invert_intrinsics(K),
+        )
