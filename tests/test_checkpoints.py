@@ -217,6 +217,29 @@ def test_official_layout_loads_strictly(tmp_path: Path, size: str, dim: int, dep
 
 
 @pytest.mark.skipif(not KEYS_JSON.is_file(), reason="needs shared/specs/depth_anything_keys.json")
+@pytest.mark.parametrize("size", ["vits", "vitb", "vitl"])
+def test_key_tables_of_every_released_size(size: str) -> None:
+    """DepthNet's keys are the official ones; the HF mapping covers the on-disk and v5 tables exactly."""
+    from endodac_recipe.models.checkpoints import _hf_source
+
+    tables = json.loads(KEYS_JSON.read_text())[size]
+    with torch.device("meta"):  # shapes only: no memory, no init time
+        net = build_depth_net(size)
+    official = {k: list(s) for k, s in tables["official"]}
+    model = {k: list(v.shape) for k, v in net.state_dict().items() if not k.startswith("depth_head.conv_depth_")}
+    assert model == {k: s for k, s in official.items() if k != "pretrained.mask_token"}
+    for layout, v5_names in (("hf_disk", False), ("hf_in_memory_v5", True)):
+        hf = {k: list(s) for k, s in tables[layout]}
+        used: list[str] = []
+        for key, shape in official.items():
+            sources, _ = _hf_source(key, v5_names)
+            used.extend(sources)
+            rows = sum(hf[src][0] for src in sources)
+            assert [rows, *hf[sources[0]][1:]] == shape, (layout, key, sources)
+        assert sorted(used) == sorted(hf), layout
+
+
+@pytest.mark.skipif(not KEYS_JSON.is_file(), reason="needs shared/specs/depth_anything_keys.json")
 def test_official_layout_removed_or_renamed_key_fails(tmp_path: Path) -> None:
     sd = _official_state_dict("vits")
     removed = dict(sd)

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+from endodac_recipe.models.adapters import (
+    DECODER_MODULES,
+    ParameterBreakdown,
+    apply_dvlora,
+    parameter_breakdown,
+)
 from endodac_recipe.models.checkpoints import (
     CheckpointMismatchError,
     depth_anything_state_dict,
@@ -21,6 +27,7 @@ from endodac_recipe.models.depth_net import (
 )
 
 __all__ = [
+    "DECODER_MODULES",
     "ENCODERS",
     "BackboneFeatures",
     "CheckpointMismatchError",
@@ -28,10 +35,13 @@ __all__ = [
     "DepthNetConfig",
     "EncoderSpec",
     "MultiScaleOutput",
+    "ParameterBreakdown",
     "ZeroShotOutput",
+    "apply_dvlora",
     "build_depth_net",
     "default_layer_indices",
     "depth_anything_state_dict",
     "dinov2_interpolate_pos_embed",
     "load_depth_anything",
+    "parameter_breakdown",
 ]

@@ -1,0 +1,129 @@
+"""Inference time of the adapted EndoDAC DepthNet (merged) against plain Depth Anything, side by side.
+
+For each encoder the two networks share the same frozen weights (random: speed does not depend on
+values). "DA zero-shot" is Depth Anything's released head (``mode="zero_shot"``). "EndoDAC merged"
+is the DepthNet after ``apply_dvlora`` (r = 4, ConvNeck at 4 blocks, four decoders) and
+``merge_and_unload()``: DV-LoRA folds into the MLP weights, the ConvNeck blocks and the four
+multi-scale decoders remain (``mode="multiscale"``). The paper's Table 1 gives 13.8 ms against
+17.7 ms on a GPU (1.28x); the target here is <= 1.10x.
+
+Runs are interleaved (one of each per round) and the median is reported, so that load from other
+processes on a shared CPU affects both sides alike.
+
+    python benchmarks/depthnet_speed.py                       # vits and vitb, input 224 x 280
+    python benchmarks/depthnet_speed.py --endodac-input 256 320   # also the reference's 256 x 320 frames
+    python benchmarks/depthnet_speed.py --threads 1 --clock process  # steadier on a busy shared CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from endodac_recipe.models import DepthNet, apply_dvlora, build_depth_net
+
+
+@dataclass
+class Timing:
+    """Median and spread (ms) of one network's forward pass."""
+
+    median_ms: float
+    iqr_ms: float
+
+
+def _interleaved(
+    fns: list[Callable[[], object]], rounds: int, warmup: int, clock: Callable[[], float] = time.perf_counter
+) -> list[Timing]:
+    for _ in range(warmup):
+        for fn in fns:
+            fn()
+    samples: list[list[float]] = [[] for _ in fns]
+    for _ in range(rounds):
+        for fn, out in zip(fns, samples):
+            start = clock()
+            fn()
+            out.append((clock() - start) * 1e3)
+    timings = []
+    for s in samples:
+        q = statistics.quantiles(s, n=4) if len(s) >= 4 else [min(s), 0.0, max(s)]
+        timings.append(Timing(statistics.median(s), q[2] - q[0]))
+    return timings
+
+
+def merged_endodac(net: DepthNet) -> DepthNet:
+    """A merged copy of ``net`` adapted as in the paper (r = 4, ConvNeck at 2, 5, 8, 11 / 5, 11, 17, 23)."""
+    adapted = apply_dvlora(copy.deepcopy(net), r=4)
+    merged = adapted.merge_and_unload()
+    if not isinstance(merged, DepthNet):
+        raise RuntimeError(f"merge_and_unload returned {type(merged).__name__}, not a DepthNet")
+    return merged.eval()
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--encoders", nargs="+", default=["vits", "vitb"], choices=["vits", "vitb", "vitl"])
+    parser.add_argument("--size", nargs=2, type=int, default=[224, 280], metavar=("H", "W"), help="ViT and input size")
+    parser.add_argument(
+        "--endodac-input",
+        nargs=2,
+        type=int,
+        default=None,
+        metavar=("H", "W"),
+        help="also time EndoDAC on frames of this size (resized inside to --size), e.g. 256 320",
+    )
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument(
+        "--clock",
+        choices=["wall", "process"],
+        default="wall",
+        help="wall: elapsed time; process: this process's CPU time, steadier on a shared machine with --threads 1",
+    )
+    args = parser.parse_args(argv)
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    vit_size = tuple(args.size)
+
+    print(
+        f"DepthNet inference, CPU ({platform.processor() or platform.machine()}), torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, batch {args.batch}, {args.clock} clock, median of {args.rounds} "
+        f"interleaved runs after {args.warmup} warm-up"
+    )
+    header = f"{'encoder':<8}{'input':>10}{'DA zero-shot ms':>18}{'EndoDAC merged ms':>20}{'ratio':>8}"
+    print(header)
+    print("-" * len(header))
+    torch.manual_seed(0)
+    for encoder in args.encoders:
+        plain = build_depth_net(encoder, vit_size=vit_size).eval()
+        merged = merged_endodac(plain)
+        images = torch.rand(args.batch, 3, *vit_size)
+        cases = [("x".join(map(str, vit_size)), images)]
+        if args.endodac_input is not None:
+            cases.append(("x".join(map(str, args.endodac_input)), torch.rand(args.batch, 3, *args.endodac_input)))
+        with torch.inference_mode():
+            for label, endodac_images in cases:
+                da, ed = _interleaved(
+                    [lambda: plain(images, mode="zero_shot"), lambda: merged(endodac_images, mode="multiscale")],
+                    rounds=args.rounds,
+                    warmup=args.warmup,
+                    clock=clock,
+                )
+                print(
+                    f"{encoder:<8}{label:>10}{da.median_ms:>12.1f} ±{da.iqr_ms:<4.1f}"
+                    f"{ed.median_ms:>14.1f} ±{ed.iqr_ms:<4.1f}{ed.median_ms / da.median_ms:>7.2f}x"
+                )
+    print("(± is the interquartile range; DA always runs at the ViT size, EndoDAC on the 'input' frames)")
+
+
+if __name__ == "__main__":
+    main()
