@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from endodac_recipe.geometry import flow_warp
-from endodac_recipe.losses import main_loss, position_loss, ReprojectionTerms
+from endodac_recipe.losses import ReprojectionTerms, main_loss, position_loss
 from endodac_recipe.models.lighting import (
     AppearanceFlowNet,
     OpticalFlowNet,

@@ -212,9 +212,7 @@ class OpticalFlowNet(_PairUNet):
 class AppearanceFlowNet(_PairUNet):
     """The "transform" network: per-pixel brightness change between a registration and the target.
 
-    Args:
-        encoder_weights: optional local ImageNet ResNet-18 state dict for the encoder.
-        num_scales: number of output scales (4 in EndoDAC).
+    Constructor arguments as :class:`OpticalFlowNet`.
     """
 
     def __init__(self, encoder_weights: str | os.PathLike[str] | None = None, num_scales: int = 4) -> None:
