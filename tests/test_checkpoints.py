@@ -180,6 +180,13 @@ def test_hf_missing_key_is_named_in_hf_terms(tmp_path: Path) -> None:
     assert gone in str(err.value) and "neck.extra.weight" in str(err.value)
     assert err.value.missing == [gone] and err.value.unexpected == ["neck.extra.weight"]
 
+    cfg_path = tmp_path / "hf" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["depth_estimation_type"] = "metric"
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="depth_estimation_type='metric'"):
+        load_depth_anything(tmp_path / "hf")
+
 
 # --------------------------------------------------------------------------- official layouts
 
@@ -319,3 +326,5 @@ def test_loader_errors_name_the_fix(tmp_path: Path) -> None:
         load_depth_anything(tmp_path / "ddp.pth", version="v1")
     with pytest.raises(FileNotFoundError):
         load_depth_anything(tmp_path / "absent.pth", version="v1")
+    with pytest.raises(TypeError, match="infers"):
+        load_depth_anything(tmp_path / "w.pth", version="v1", encoder="vitb")

@@ -376,6 +376,9 @@ def load_depth_anything(
         CheckpointMismatchError: missing, unexpected or mis-shaped keys (first few of each, and counts).
         ValueError: the version is needed but not given, or contradicts the file.
     """
+    clash = sorted({"encoder", "version", "layer_indices"} & set(config))
+    if clash:
+        raise TypeError(f"load_depth_anything infers {clash} from the file; pass version/layer_indices as arguments")
     raw = _read_checkpoint(path)
     sd, name = raw.state_dict, raw.name
     layout = _layout(set(sd), name)
@@ -391,6 +394,7 @@ def load_depth_anything(
             )
         if layer_indices is not None and tuple(layer_indices) != taps:
             raise ValueError(f"{name} taps blocks {list(taps)} (config out_indices), not {list(layer_indices)}")
+        # A label only: the explicit taps below decide which blocks feed the head.
         version = "v1" if taps == default_layer_indices(spec.depth, "v1") else "v2"
         layer_indices = taps  # type: ignore[assignment]
         v5_names = any(".attention.q_proj." in k for k in sd)
