@@ -1,1 +1,122 @@
-"""Endoscopic data: the synthetic default and the SCARED / Hamlyn / C3VD / video / folder loaders."""
+"""Endoscopic data: the synthetic default and the SCARED / Hamlyn / C3VD / video / folder loaders.
+
+Entry points: :func:`build_train_dataset`, :func:`build_depth_eval_dataset`,
+:func:`build_pose_eval_dataset` and :func:`ensure_synthetic_dataset`; samples and batches are the
+dataclasses of :mod:`.samples` (use ``collate_train`` etc. as ``DataLoader(collate_fn=...)``).
+"""
+
+from __future__ import annotations
+
+from .augment import AugmentConfig, AugmentDraw, ColorJitterDraw, apply_color_jitter, draw_augmentation
+from .builders import (
+    DEPTH_EVAL_KINDS,
+    POSE_EVAL_KINDS,
+    TRAIN_KINDS,
+    build_depth_eval_dataset,
+    build_pose_eval_dataset,
+    build_train_dataset,
+)
+from .c3vd import C3VD_CROP_BOX, C3VD_DEPTH_CAP_MM, C3VD_DEPTH_SCALE_MM, C3VDDepthEvalDataset
+from .errors import DataError, DataWarning
+from .frames import FrameRecord, TrainFrameDataset
+from .hamlyn import HAMLYN_CROP_BOX, HAMLYN_DEPTH_CAP_MM, HamlynDepthEvalDataset
+from .samples import (
+    SCARED_NORMALIZED_K,
+    DepthEvalBatch,
+    DepthEvalSample,
+    PosePairBatch,
+    PosePairSample,
+    TrainBatch,
+    TrainSample,
+    as_normalized_K,
+    collate_depth_eval,
+    collate_pose_pairs,
+    collate_train,
+    intrinsics_pyramid,
+)
+from .scared import (
+    SCARED_DEPTH_CAP_MM,
+    ScaredDepthEvalDataset,
+    ScaredPosePairDataset,
+    SplitLine,
+    export_gt_depths,
+    export_gt_poses,
+    read_camera_pose,
+    read_split_file,
+    relative_pose,
+)
+from .scared_raw import PrepareReport, prepare_scared
+from .synthetic import (
+    GenerationReport,
+    LightConfig,
+    RenderedFrame,
+    SurfaceConfig,
+    SyntheticConfig,
+    SyntheticScene,
+    TextureConfig,
+    TrajectoryConfig,
+    default_synthetic_root,
+    ensure_synthetic_dataset,
+    generate_synthetic_dataset,
+)
+from .video import decode_video_frames
+
+__all__ = [
+    "C3VD_CROP_BOX",
+    "C3VD_DEPTH_CAP_MM",
+    "C3VD_DEPTH_SCALE_MM",
+    "DEPTH_EVAL_KINDS",
+    "HAMLYN_CROP_BOX",
+    "HAMLYN_DEPTH_CAP_MM",
+    "POSE_EVAL_KINDS",
+    "SCARED_DEPTH_CAP_MM",
+    "SCARED_NORMALIZED_K",
+    "TRAIN_KINDS",
+    "AugmentConfig",
+    "AugmentDraw",
+    "C3VDDepthEvalDataset",
+    "ColorJitterDraw",
+    "DataError",
+    "DataWarning",
+    "DepthEvalBatch",
+    "DepthEvalSample",
+    "FrameRecord",
+    "GenerationReport",
+    "HamlynDepthEvalDataset",
+    "LightConfig",
+    "PosePairBatch",
+    "PosePairSample",
+    "PrepareReport",
+    "RenderedFrame",
+    "ScaredDepthEvalDataset",
+    "ScaredPosePairDataset",
+    "SplitLine",
+    "SurfaceConfig",
+    "SyntheticConfig",
+    "SyntheticScene",
+    "TextureConfig",
+    "TrainBatch",
+    "TrainFrameDataset",
+    "TrainSample",
+    "TrajectoryConfig",
+    "apply_color_jitter",
+    "as_normalized_K",
+    "build_depth_eval_dataset",
+    "build_pose_eval_dataset",
+    "build_train_dataset",
+    "collate_depth_eval",
+    "collate_pose_pairs",
+    "collate_train",
+    "decode_video_frames",
+    "default_synthetic_root",
+    "draw_augmentation",
+    "ensure_synthetic_dataset",
+    "export_gt_depths",
+    "export_gt_poses",
+    "generate_synthetic_dataset",
+    "intrinsics_pyramid",
+    "prepare_scared",
+    "read_camera_pose",
+    "read_split_file",
+    "relative_pose",
+]

@@ -1,0 +1,286 @@
+"""Typed samples and batches produced by the data sets, their collate functions, and K per scale.
+
+These replace the reference's ``inputs[("color", f, s)]`` dictionaries. Only scale 0 of the images
+is produced here (PIL LANCZOS from the raw frame); the trainer builds the lower scales itself. K is
+given for every scale s = 0..S-1 as in monodepth2: row 0 of the normalised K times W // 2^s, row 1
+times H // 2^s (spec §1.6).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "SCARED_NORMALIZED_K",
+    "DepthEvalBatch",
+    "DepthEvalSample",
+    "PosePairBatch",
+    "PosePairSample",
+    "TrainBatch",
+    "TrainSample",
+    "as_normalized_K",
+    "collate_depth_eval",
+    "collate_pose_pairs",
+    "collate_train",
+    "intrinsics_pyramid",
+]
+
+#: The single normalised K that AF-SfMLearner and EndoDAC use for every SCARED frame (spec §1.6):
+#: fx = 0.82 W, fy = 1.02 H, cx = 0.5 W, cy = 0.5 H. Also the initial guess for unknown cameras.
+SCARED_NORMALIZED_K: np.ndarray = np.array(
+    [[0.82, 0.0, 0.5, 0.0], [0.0, 1.02, 0.5, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+    dtype=np.float32,
+)
+
+
+def as_normalized_K(intrinsics: np.ndarray | Tensor | Sequence[Sequence[float]]) -> np.ndarray:
+    """Validate normalised intrinsics (3x3 or 4x4) and return them as a 4x4 float32 array.
+
+    Normalised means row 0 divided by the image width and row 1 by the height, so fx = 0.82 means
+    a focal length of 0.82 W pixels.
+
+    Raises:
+        ValueError: wrong shape, non-finite values, or values that look like pixel units.
+    """
+    k = np.asarray(intrinsics.detach().cpu() if isinstance(intrinsics, Tensor) else intrinsics, dtype=np.float64)
+    if k.shape not in ((3, 3), (4, 4)):
+        raise ValueError(f"intrinsics must be a normalised 3x3 or 4x4 matrix, got shape {k.shape}.")
+    if not np.all(np.isfinite(k)):
+        raise ValueError(f"intrinsics contain non-finite values: {k.tolist()}.")
+    fx, fy, cx, cy = k[0, 0], k[1, 1], k[0, 2], k[1, 2]
+    if fx <= 0 or fy <= 0:
+        raise ValueError(f"intrinsics need positive focal lengths, got fx={fx}, fy={fy}.")
+    if max(fx, fy, abs(cx), abs(cy)) > 20:
+        raise ValueError(
+            f"intrinsics look like pixel units (fx={fx}, cx={cx}); give them normalised: divide row 0 by "
+            "the image width and row 1 by the height (SCARED: fx=0.82, fy=1.02, cx=cy=0.5)."
+        )
+    out = np.eye(4, dtype=np.float32)
+    out[:3, :3] = k[:3, :3]
+    return out
+
+
+def intrinsics_pyramid(
+    normalized_K: np.ndarray | Tensor, height: int, width: int, num_scales: int
+) -> tuple[Tensor, Tensor]:
+    """Pixel intrinsics for scales s = 0..S-1 from a normalised K (reference ``mono_dataset.py``).
+
+    Args:
+        normalized_K: (4, 4) or (3, 3) normalised intrinsics.
+        height, width: scale-0 image size in pixels.
+        num_scales: S.
+
+    Returns:
+        K (S, 4, 4) float32 with row 0 times ``width // 2**s`` and row 1 times ``height // 2**s``, and
+        inv_K (S, 4, 4), its pseudo-inverse.
+    """
+    if num_scales < 1:
+        raise ValueError(f"num_scales must be >= 1, got {num_scales}.")
+    base = torch.from_numpy(as_normalized_K(normalized_K))
+    ks = []
+    for s in range(num_scales):
+        k = base.clone()
+        k[0, :] *= width // (2**s)
+        k[1, :] *= height // (2**s)
+        ks.append(k)
+    K = torch.stack(ks)
+    return K, torch.linalg.pinv(K)
+
+
+@dataclass
+class TrainSample:
+    """One training sample: a target frame and its temporal neighbours.
+
+    Attributes:
+        frame_ids: offsets of the frames, target first (default (0, -1, 1)).
+        color: (F, 3, H, W) float32 in [0, 1], un-augmented (flip applied), in ``frame_ids`` order;
+            the photometric targets and warped sources.
+        color_aug: (F, 3, H, W) float32, ``color`` with the colour jitter (one draw for all frames);
+            the network inputs. Equal to ``color`` when not jittered.
+        K: (S, 4, 4) float32 pixel intrinsics for scales 0..S-1.
+        inv_K: (S, 4, 4) float32.
+        intrinsics_known: False when K is only the SCARED default guess (video / folder data without
+            given intrinsics); the trainer should then learn K and use this one only if told to.
+        index: position of the sample in its data set.
+        name: e.g. ``"dataset1/keyframe1 12"`` (folder and 1-based frame index).
+    """
+
+    frame_ids: tuple[int, ...]
+    color: Tensor
+    color_aug: Tensor
+    K: Tensor
+    inv_K: Tensor
+    intrinsics_known: bool
+    index: int
+    name: str
+
+
+@dataclass
+class TrainBatch:
+    """A batch of :class:`TrainSample`: color / color_aug (B, F, 3, H, W), K / inv_K (B, S, 4, 4),
+    index (B,) int64, names list of B strings; frame_ids and intrinsics_known shared by the batch."""
+
+    frame_ids: tuple[int, ...]
+    color: Tensor
+    color_aug: Tensor
+    K: Tensor
+    inv_K: Tensor
+    intrinsics_known: bool
+    index: Tensor
+    names: list[str]
+
+    def __len__(self) -> int:
+        return self.color.shape[0]
+
+    def frame(self, frame_id: int, *, augmented: bool = False) -> Tensor:
+        """(B, 3, H, W) images of one frame id (e.g. -1), jittered when ``augmented``."""
+        if frame_id not in self.frame_ids:
+            raise KeyError(f"frame id {frame_id} is not in this batch's frame_ids {self.frame_ids}.")
+        images = self.color_aug if augmented else self.color
+        return images[:, self.frame_ids.index(frame_id)]
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> TrainBatch:
+        """A copy with every tensor on ``device``."""
+        return TrainBatch(
+            frame_ids=self.frame_ids,
+            color=self.color.to(device, non_blocking=non_blocking),
+            color_aug=self.color_aug.to(device, non_blocking=non_blocking),
+            K=self.K.to(device, non_blocking=non_blocking),
+            inv_K=self.inv_K.to(device, non_blocking=non_blocking),
+            intrinsics_known=self.intrinsics_known,
+            index=self.index.to(device, non_blocking=non_blocking),
+            names=list(self.names),
+        )
+
+    def pin_memory(self) -> TrainBatch:
+        """Used by ``DataLoader(pin_memory=True)``."""
+        return TrainBatch(
+            frame_ids=self.frame_ids,
+            color=self.color.pin_memory(),
+            color_aug=self.color_aug.pin_memory(),
+            K=self.K.pin_memory(),
+            inv_K=self.inv_K.pin_memory(),
+            intrinsics_known=self.intrinsics_known,
+            index=self.index.pin_memory(),
+            names=list(self.names),
+        )
+
+
+def collate_train(samples: Sequence[TrainSample]) -> TrainBatch:
+    """Stack :class:`TrainSample` into a :class:`TrainBatch` (``DataLoader(collate_fn=collate_train)``).
+
+    Raises:
+        ValueError: empty input, or samples that disagree on frame_ids, size or intrinsics_known.
+    """
+    if not samples:
+        raise ValueError("collate_train got no samples.")
+    first = samples[0]
+    for s in samples[1:]:
+        if s.frame_ids != first.frame_ids:
+            raise ValueError(f"samples disagree on frame_ids: {first.frame_ids} vs {s.frame_ids} ({s.name}).")
+        if s.color.shape != first.color.shape:
+            raise ValueError(
+                f"samples disagree on image shape: {tuple(first.color.shape)} ({first.name}) vs "
+                f"{tuple(s.color.shape)} ({s.name})."
+            )
+        if s.intrinsics_known != first.intrinsics_known:
+            raise ValueError("samples disagree on intrinsics_known; do not mix data with and without known K.")
+    return TrainBatch(
+        frame_ids=first.frame_ids,
+        color=torch.stack([s.color for s in samples]),
+        color_aug=torch.stack([s.color_aug for s in samples]),
+        K=torch.stack([s.K for s in samples]),
+        inv_K=torch.stack([s.inv_K for s in samples]),
+        intrinsics_known=first.intrinsics_known,
+        index=torch.tensor([s.index for s in samples], dtype=torch.long),
+        names=[s.name for s in samples],
+    )
+
+
+@dataclass
+class DepthEvalSample:
+    """One depth-evaluation frame.
+
+    Attributes:
+        image: (3, H, W) float32 in [0, 1], resized (LANCZOS) to the requested (height, width), after
+            the data set's crop.
+        depth_gt: (H0, W0) float32 ground-truth depth in mm at native resolution (after the crop);
+            0 where unknown. Predictions are resized to this size for the metrics.
+        name: identifies the frame, e.g. ``"dataset1/keyframe3 12"`` or ``"rectified14 0000000123"``.
+    """
+
+    image: Tensor
+    depth_gt: Tensor
+    name: str
+
+
+@dataclass
+class DepthEvalBatch:
+    """Batched :class:`DepthEvalSample`: image (B, 3, H, W); depth_gt a list of B (H0_i, W0_i) tensors
+    (native sizes may differ between sequences, e.g. Hamlyn); names a list of B strings."""
+
+    image: Tensor
+    depth_gt: list[Tensor]
+    names: list[str]
+
+    def __len__(self) -> int:
+        return self.image.shape[0]
+
+
+def collate_depth_eval(samples: Sequence[DepthEvalSample]) -> DepthEvalBatch:
+    """Stack the images; keep ground truth as a list. Use as ``DataLoader(collate_fn=...)``."""
+    if not samples:
+        raise ValueError("collate_depth_eval got no samples.")
+    return DepthEvalBatch(
+        image=torch.stack([s.image for s in samples]),
+        depth_gt=[s.depth_gt for s in samples],
+        names=[s.name for s in samples],
+    )
+
+
+@dataclass
+class PosePairSample:
+    """One pose-evaluation pair (spec §1.9).
+
+    Attributes:
+        target: (3, H, W) float32 in [0, 1], frame k.
+        source: (3, H, W) float32 in [0, 1], frame k + 1. The pose network sees [source, target].
+        pose_gt: (4, 4) float32 relative ground truth T_k = P_{k+1} P_k^-1 (P world-to-camera, mm):
+            maps camera-k coordinates into camera-(k+1) coordinates.
+        name: e.g. ``"dataset5/keyframe4 12"`` (folder and the 1-based index k).
+    """
+
+    target: Tensor
+    source: Tensor
+    pose_gt: Tensor
+    name: str
+
+
+@dataclass
+class PosePairBatch:
+    """Batched :class:`PosePairSample`: target / source (B, 3, H, W), pose_gt (B, 4, 4), names."""
+
+    target: Tensor
+    source: Tensor
+    pose_gt: Tensor
+    names: list[str]
+
+    def __len__(self) -> int:
+        return self.target.shape[0]
+
+
+def collate_pose_pairs(samples: Sequence[PosePairSample]) -> PosePairBatch:
+    """Stack :class:`PosePairSample` into a :class:`PosePairBatch`."""
+    if not samples:
+        raise ValueError("collate_pose_pairs got no samples.")
+    return PosePairBatch(
+        target=torch.stack([s.target for s in samples]),
+        source=torch.stack([s.source for s in samples]),
+        pose_gt=torch.stack([s.pose_gt for s in samples]),
+        names=[s.name for s in samples],
+    )

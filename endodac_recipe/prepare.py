@@ -1,0 +1,109 @@
+"""``python -m endodac_recipe.prepare``: write data sets in the AF-SfMLearner SCARED layout.
+
+Subcommands:
+
+* ``synthetic --output DIR --frames N [--seed S]``: render the synthetic endoscopy data set (exact
+  depth, pose and intrinsics) and print the generation speed in frames/s.
+* ``scared --raw DIR --output DIR [--splits DIR]``: convert the raw SCARED release (rgb.mp4 stacked
+  stereo, scene_points and frame_data archives) and export ``gt_depths.npz`` / ``gt_poses_*.npz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from .data.errors import DataError
+from .data.scared_raw import prepare_scared
+from .data.synthetic import SurfaceConfig, SyntheticConfig, generate_synthetic_dataset
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser (``--help`` explains every option)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m endodac_recipe.prepare",
+        description="Write endoscopic data sets in the AF-SfMLearner SCARED layout.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    syn = sub.add_parser(
+        "synthetic",
+        help="render synthetic endoscopic video with exact ground truth",
+        description="Render synthetic endoscopic sequences (PNG frames, scene_points TIFFs, frame_data JSON, "
+        "split files, gt_depths.npz, gt_poses_sequence*.npz) and print frames/s.",
+    )
+    defaults = SyntheticConfig()
+    syn.add_argument("--output", required=True, help="data root to create")
+    syn.add_argument("--frames", type=int, default=defaults.num_frames, help="total frames (default %(default)s)")
+    syn.add_argument("--seed", type=int, default=defaults.seed, help="random seed (default %(default)s)")
+    syn.add_argument("--sequences", type=int, default=defaults.num_sequences, help="sequences (default %(default)s)")
+    syn.add_argument("--val-sequences", type=int, default=defaults.val_sequences, help="val sequences (default %(default)s)")
+    syn.add_argument(
+        "--test-sequences", type=int, default=defaults.test_sequences, help="test / pose sequences, 0-2 (default %(default)s)"
+    )
+    syn.add_argument("--width", type=int, default=defaults.width, help="frame width (default %(default)s)")
+    syn.add_argument("--height", type=int, default=defaults.height, help="frame height (default %(default)s)")
+    syn.add_argument("--surface", choices=("heightfield", "tube"), default="heightfield", help="scene geometry")
+    syn.add_argument(
+        "--scene-points",
+        choices=("all", "eval"),
+        default=defaults.scene_points,
+        help="write scene_points TIFFs for every frame or only val/test sequences (default %(default)s)",
+    )
+    syn.add_argument("--noise", type=float, default=defaults.noise_std, help="noise std on [0, 1] (default %(default)s)")
+    syn.add_argument("--vignetting", type=float, default=defaults.vignetting, help="corner darkening (default %(default)s)")
+    syn.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it is not empty")
+    sca = sub.add_parser(
+        "scared",
+        help="convert the raw SCARED release",
+        description="Convert raw SCARED (dataset_N/keyframe_M/data/{rgb.mp4, scene_points.tar.gz, frame_data.tar.gz}) "
+        "into the AF-SfMLearner layout; datasets whose keyframes start at 0 (8, 9) are renumbered from 1.",
+    )
+    sca.add_argument("--raw", required=True, help="folder holding the raw dataset_N folders")
+    sca.add_argument("--output", required=True, help="data root to write")
+    sca.add_argument("--splits", default=None, help="copy split files from here (AF-SfMLearner splits/endovis)")
+    sca.add_argument("--no-export", action="store_true", help="do not write gt_depths.npz / gt_poses_*.npz")
+    sca.add_argument("--overwrite", action="store_true", help="replace keyframe folders that exist")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command; returns the exit status (2 for bad input, with the reason on stderr)."""
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "synthetic":
+            config = SyntheticConfig(
+                width=args.width,
+                height=args.height,
+                num_frames=args.frames,
+                num_sequences=args.sequences,
+                val_sequences=args.val_sequences,
+                test_sequences=args.test_sequences,
+                seed=args.seed,
+                noise_std=args.noise,
+                vignetting=args.vignetting,
+                scene_points=args.scene_points,
+                surface=SurfaceConfig(kind=args.surface),
+            )
+            report = generate_synthetic_dataset(args.output, config, overwrite=args.overwrite, progress=True)
+            print(
+                f"wrote {report.frames} frames ({config.width}x{config.height}, {len(report.folders)} sequences) to "
+                f"{report.root} in {report.seconds:.1f} s: {report.frames_per_second:.1f} frames/s"
+            )
+        else:
+            report = prepare_scared(
+                args.raw, args.output, splits_dir=args.splits, export=not args.no_export, overwrite=args.overwrite
+            )
+            print(f"wrote {len(report.keyframes)} keyframes, {report.frames} frames to {report.output}")
+            for path in report.split_files + report.exports:
+                print(f"  {path}")
+    except (DataError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
