@@ -645,7 +645,7 @@ class SyntheticScene:
         grain = self._x_mix[4:5, 4 * m :] @ (s[4 * m :] * att[m:])
         small_contrast = self._x_mean @ att[:m]
         blotch, fatf, large_f, small_f = raw[0:1], raw[1:2], raw[2:3], raw[3:4]
-        albedo = self._base * (1 + 0.15 * blotch)
+        albedo = self._base * (1 + 0.25 * tx.blotch_strength * blotch)
         albedo = torch.lerp(albedo, self._dark, torch.sigmoid(2.5 * (blotch - 1.0)) * tx.blotch_strength)
         if tx.fat_fraction > 0:
             albedo = torch.lerp(albedo, self._fat, torch.sigmoid(5.0 * (fatf - self._fat_threshold)))
@@ -759,7 +759,8 @@ def _render_chunk(root: str, config: SyntheticConfig, chunk: _Chunk) -> int:
         Image.fromarray(frame.image).save(image_path(root, chunk.folder, i + 1), compress_level=config.png_compress_level)
         frame_data_path(root, chunk.folder, i + 1).write_text(_frame_json(config, scene.world_to_camera(i), i))
         if chunk.with_points:
-            tifffile.imwrite(scene_points_path(root, chunk.folder, i + 1), frame.points)
+            # Interleaved RGB-style samples, as SCARED's files (OpenCV then reads them as Z, Y, X).
+            tifffile.imwrite(scene_points_path(root, chunk.folder, i + 1), frame.points, photometric="rgb")
     return chunk.stop - chunk.start
 
 
