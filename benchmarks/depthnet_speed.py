@@ -4,7 +4,8 @@ For each encoder the two networks share the same frozen weights (random: speed d
 values). "DA zero-shot" is Depth Anything's released head (``mode="zero_shot"``). "EndoDAC merged"
 is the DepthNet after ``apply_dvlora`` (r = 4, ConvNeck at 4 blocks, four decoders) and
 ``merge_and_unload()``: DV-LoRA folds into the MLP weights, the ConvNeck blocks and the four
-multi-scale decoders remain (``mode="multiscale"``). The paper's Table 1 gives 13.8 ms against
+multi-scale decoders remain (``mode="multiscale"``); a last column runs only the scale-0 decoder,
+all that inference needs (``scales=(0,)``). The paper's Table 1 gives 13.8 ms against
 17.7 ms on a GPU (1.28x); the target here is <= 1.10x.
 
 Runs are interleaved (one of each per round) and the median is reported, so that load from other
@@ -99,7 +100,10 @@ def main(argv: list[str] | None = None) -> None:
         f"{torch.get_num_threads()} threads, batch {args.batch}, {args.clock} clock, median of {args.rounds} "
         f"interleaved runs after {args.warmup} warm-up"
     )
-    header = f"{'encoder':<8}{'input':>10}{'DA zero-shot ms':>18}{'EndoDAC merged ms':>20}{'ratio':>8}"
+    header = (
+        f"{'encoder':<8}{'input':>10}{'DA zero-shot ms':>18}{'EndoDAC merged ms':>20}{'ratio':>8}"
+        f"{'scale 0 only ms':>18}{'ratio':>8}"
+    )
     print(header)
     print("-" * len(header))
     torch.manual_seed(0)
@@ -112,8 +116,12 @@ def main(argv: list[str] | None = None) -> None:
             cases.append(("x".join(map(str, args.endodac_input)), torch.rand(args.batch, 3, *args.endodac_input)))
         with torch.inference_mode():
             for label, endodac_images in cases:
-                da, ed = _interleaved(
-                    [lambda: plain(images, mode="zero_shot"), lambda: merged(endodac_images, mode="multiscale")],
+                da, ed, ed0 = _interleaved(
+                    [
+                        lambda: plain(images, mode="zero_shot"),
+                        lambda: merged(endodac_images, mode="multiscale"),
+                        lambda: merged(endodac_images, mode="multiscale", scales=(0,)),
+                    ],
                     rounds=args.rounds,
                     warmup=args.warmup,
                     clock=clock,
@@ -121,8 +129,12 @@ def main(argv: list[str] | None = None) -> None:
                 print(
                     f"{encoder:<8}{label:>10}{da.median_ms:>12.1f} ±{da.iqr_ms:<4.1f}"
                     f"{ed.median_ms:>14.1f} ±{ed.iqr_ms:<4.1f}{ed.median_ms / da.median_ms:>7.2f}x"
+                    f"{ed0.median_ms:>12.1f} ±{ed0.iqr_ms:<4.1f}{ed0.median_ms / da.median_ms:>7.2f}x"
                 )
-    print("(± is the interquartile range; DA always runs at the ViT size, EndoDAC on the 'input' frames)")
+    print(
+        "(± is the interquartile range; DA always runs at the ViT size, EndoDAC on the 'input' frames;\n"
+        " 'EndoDAC merged' runs all four decoders (training output), 'scale 0 only' the finest (inference))"
+    )
 
 
 if __name__ == "__main__":

@@ -174,3 +174,21 @@ def test_resize_option_accepts_any_size() -> None:
     assert feats.grid == (4, 5)  # 56 x 70
     assert [tuple(d.shape[-2:]) for d in out.disparities] == [(50, 75), (25, 37), (12, 18), (6, 9)]
     assert depth.shape == (1, 50, 75)
+
+
+def test_inference_can_run_only_the_finest_decoder() -> None:
+    net = _tiny()
+    images = torch.rand(1, 3, 256, 320)
+    with torch.no_grad():
+        full = net(images)
+        finest = net(images, scales=(0,))
+        some = net(images, scales=(3, 1))
+    assert finest.scales == (0,) and len(finest.disparities) == 1
+    assert torch.equal(finest.at(0), full.disparities[0])
+    assert torch.equal(some.at(1), full.at(1)) and torch.equal(some.disparities[0], full.disparities[3])
+    with pytest.raises(KeyError, match="scale 2 was not computed"):
+        some.at(2)
+    with pytest.raises(ValueError, match="scales must be distinct"):
+        net(images, scales=(0, 0))
+    with pytest.raises(ValueError, match="scales must be distinct"):
+        net(images, scales=(4,))

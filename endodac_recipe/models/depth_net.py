@@ -15,6 +15,7 @@ and the outputs come back at the input resolution.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -155,12 +156,21 @@ class DepthNetConfig:
 
 @dataclass
 class MultiScaleOutput:
-    """EndoDAC output: ``disparities[s]`` is (B, 1, H // 2**s, W // 2**s) in (0, 1), s = 0..3, of the input (H, W).
+    """EndoDAC output: the disparity at scale s is (B, 1, H // 2**s, W // 2**s) in (0, 1), for input (H, W).
 
-    The disparity is the sigmoid output of decoder s (unitless); the training recipe maps it to depth.
+    ``disparities[i]`` is scale ``scales[i]``; with the default (all four scales) that is
+    ``disparities[s]`` for s = 0..3. The disparity is the sigmoid output of decoder s (unitless);
+    the training recipe maps it to depth.
     """
 
     disparities: list[torch.Tensor]
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+
+    def at(self, scale: int) -> torch.Tensor:
+        """The disparity at ``scale``; raises if it was not computed."""
+        if scale not in self.scales:
+            raise KeyError(f"scale {scale} was not computed (scales={self.scales})")
+        return self.disparities[self.scales.index(scale)]
 
 
 @dataclass
@@ -335,17 +345,24 @@ class DepthNet(nn.Module):
         feats = self.forward_features(images)
         return self.depth_head.fuse(feats.tokens, feats.grid), feats
 
-    def forward(self, images: torch.Tensor, mode: Mode = "multiscale") -> MultiScaleOutput | ZeroShotOutput:
+    def forward(
+        self, images: torch.Tensor, mode: Mode = "multiscale", scales: Sequence[int] = (0, 1, 2, 3)
+    ) -> MultiScaleOutput | ZeroShotOutput:
         """Predict disparity or relative depth.
 
         Args:
             images: (B, 3, H, W) RGB in [0, 1].
-            mode: "multiscale" -> :class:`MultiScaleOutput` (the four EndoDAC decoders, scale 0 first,
+            mode: "multiscale" -> :class:`MultiScaleOutput` (the EndoDAC decoders, scale 0 first,
                 scale s at (H // 2**s, W // 2**s)); "zero_shot" -> :class:`ZeroShotOutput` (Depth
                 Anything's own head, (B, H, W)).
+            scales: with "multiscale", the decoders to run. Training needs all four; inference
+                only needs ``(0,)``, which skips three decoders.
         """
         if mode not in ("multiscale", "zero_shot"):
             raise ValueError(f"mode must be 'multiscale' or 'zero_shot', got {mode!r}")
+        scales = tuple(int(s) for s in scales)
+        if not scales or len(set(scales)) != len(scales) or any(not 0 <= s <= 3 for s in scales):
+            raise ValueError(f"scales must be distinct values among 0, 1, 2, 3, got {scales}")
         paths, feats = self.fusion_paths(images)
         h, w = feats.input_size
         if mode == "zero_shot":
@@ -355,13 +372,13 @@ class DepthNet(nn.Module):
                 depth = F.interpolate(depth[:, None], size=(h, w), mode="bilinear", align_corners=True)[:, 0]
             return ZeroShotOutput(depth=depth)
         disparities = []
-        for s, disp in enumerate(self.depth_head.multiscale(paths)):
+        for s, disp in zip(scales, self.depth_head.multiscale(paths, scales)):
             target = (h // 2**s, w // 2**s)
             if tuple(disp.shape[-2:]) != target:
                 # A convex resampling, so the disparity stays in (0, 1).
                 disp = F.interpolate(disp, size=target, mode="bilinear", align_corners=False)
             disparities.append(disp)
-        return MultiScaleOutput(disparities=disparities)
+        return MultiScaleOutput(disparities=disparities, scales=scales)
 
 
 def build_depth_net(

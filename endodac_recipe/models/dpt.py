@@ -233,6 +233,7 @@ class DPTHead(nn.Module):
         out = F.relu(s.output_conv2(out))
         return out.squeeze(1)
 
-    def multiscale(self, paths: FusionPaths) -> list[torch.Tensor]:
-        """EndoDAC's four sigmoid disparities, scale 0 (from ``path1``) first: (B, 1, 2 h_k, 2 w_k) in (0, 1)."""
-        return [torch.sigmoid(dec(p)) for dec, p in zip(self.decoders(), paths.finest_first())]
+    def multiscale(self, paths: FusionPaths, scales: Sequence[int] = (0, 1, 2, 3)) -> list[torch.Tensor]:
+        """EndoDAC's sigmoid disparities at ``scales`` (decoder s reads ``path{s+1}``): (B, 1, 2 h_s, 2 w_s) in (0, 1)."""
+        decoders, inputs = self.decoders(), paths.finest_first()
+        return [torch.sigmoid(decoders[s](inputs[s])) for s in scales]
