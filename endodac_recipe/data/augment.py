@@ -81,11 +81,12 @@ def draw_augmentation(rng: np.random.Generator, config: AugmentConfig = AugmentC
 
 
 def _adjust_hue(img: Image.Image, hue: float) -> Image.Image:
-    # Same as torchvision's PIL path: rotate the 8-bit H channel of HSV, wrapping around.
+    # Same as torchvision's PIL path: rotate the 8-bit H channel of HSV by int(hue * 255) (truncated
+    # toward zero), wrapping around.
     if hue == 0.0:
         return img
     h, s, v = img.convert("HSV").split()
-    shift = int(round(hue * 255.0)) % 256
+    shift = int(hue * 255.0) % 256
     rotated = ((np.asarray(h, dtype=np.int16) + shift) % 256).astype(np.uint8)
     return Image.merge("HSV", (Image.fromarray(rotated, mode="L"), s, v)).convert("RGB")
 

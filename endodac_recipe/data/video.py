@@ -149,27 +149,27 @@ def _sequence_records(
                 f"{needed}. Use a longer video, a smaller stride or fewer frame ids."
             )
             continue
-        bad: set[int] = set()
+        bad: dict[int, str] = {}
         for i, path in enumerate(frames):
             try:
                 size = image_size(path, context=what)
             except DataError as exc:
-                problems.append(str(exc))
-                bad.add(i)
+                bad[i] = str(exc)
                 continue
             if reference is None:
                 reference, reference_path = size, path
             elif size != reference:
-                problems.append(
+                bad[i] = (
                     f"{what}: frame {path} is {size[0]}x{size[1]} but {reference_path} is "
                     f"{reference[0]}x{reference[1]}; mixed image sizes are not supported: resize or crop the frames "
                     "to one size first."
                 )
-                bad.add(i)
         for i in range(lo, len(frames) - hi):
             total += 1
             idx = [i + o for o in offsets]
-            if bad.intersection(idx):
+            broken = [j for j in idx if j in bad]
+            if broken:
+                problems.append(f"sample {name} {i + 1}: {bad[broken[0]]}")
                 continue
             records.append(
                 FrameRecord(
