@@ -72,6 +72,10 @@ __all__ = [
 _FORMAT_VERSION = 1
 _MARKER = "synthetic_config.json"
 _CHUNK_FRAMES = 25
+# exp() arguments are kept above this: results that underflow into float32 denormals make every
+# later operation on them many times slower on x86 (e^-80 ~ 1.8e-35 is still a normal float).
+_EXP_FLOOR = -80.0
+_CLEARANCE_MM = 30.0
 _MIN_FRAMES_FOR_WORKERS = 100
 
 
@@ -95,7 +99,7 @@ class SurfaceConfig:
 
     kind: str = field(default="heightfield", metadata={"help": "'heightfield' (open surface) or 'tube'"})
     distance_mm: float = field(
-        default=75.0,
+        default=70.0,
         metadata={"help": "heightfield: mean surface distance ahead of the mean camera; tube: end-wall distance"},
     )
     distance_jitter: float = field(
@@ -353,15 +357,14 @@ def _solve_bracketed(
     ftol: float = 2e-5,
     max_iter: int = 60,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Root of f on [lo, hi] with f(lo) <= 0 <= f(hi), vectorised "rtsafe" (Numerical Recipes):
-    Newton steps, bisection when a step would leave the bracket or shrink it too slowly.
+    """Root of f on [lo, hi] with f(lo) <= 0 <= f(hi), vectorised: Newton steps, and bisection when a
+    step would leave the bracket (non-finite steps fail that test too).
 
     ``fn(t)`` returns (f, df/dt, extra); returns (t, extra at the last evaluation). A pixel stops
     once |f| <= ``ftol`` (mm, about float32 resolution at 100 mm); the loop ends when every pixel's
     last step is below ``tol`` (mm).
     """
     t = 0.5 * (lo + hi) if start is None else torch.minimum(torch.maximum(start, lo), hi)
-    dx_old = hi - lo
     extra = None
     change = torch.tensor(float("inf"))
     for _ in range(max_iter):
@@ -370,10 +373,9 @@ def _solve_bracketed(
         lo = torch.where(below, t, lo)
         hi = torch.where(below, hi, t)
         step = t - f / df
-        newton = (step >= lo) & (step <= hi) & torch.isfinite(step) & ((2 * f).abs() <= (dx_old * df).abs())
-        t_new = torch.where(f.abs() <= ftol, t, torch.where(newton, step, 0.5 * (lo + hi)))
-        dx_old = t_new - t
-        change = dx_old.abs().max()
+        t_new = torch.where((step >= lo) & (step <= hi), step, 0.5 * (lo + hi))
+        t_new = torch.where(f.abs() <= ftol, t, t_new)
+        change = (t_new - t).abs().max()
         t = t_new
         if change < tol:
             break
@@ -393,7 +395,8 @@ def sequence_layout(config: SyntheticConfig) -> list[tuple[str, str, int]]:
 class SyntheticScene:
     """One random scene (surface, texture, trajectory) and its renderer.
 
-    Scene frame: the camera's mean position is the origin and the camera looks along +z; the
+    Scene frame: the camera wanders around the origin (kept at least 30 mm in front of the surface)
+    and looks along +z; the
     height field's mean plane is z = :attr:`surface_distance_mm` (``surface.distance_mm`` times a
     per-scene factor); the tube's axis is the z axis and its end wall lies at that z.
 
@@ -406,6 +409,7 @@ class SyntheticScene:
     def __init__(self, config: SyntheticConfig, seed: int | tuple[int, ...], num_frames: int) -> None:
         self.config = config
         self.num_frames = int(num_frames)
+        self._buffers: dict[str, torch.Tensor] = {}
         rng = np.random.default_rng(seed)
         sc, tx = config.surface, config.texture
         #: this scene's surface distance (mm): the height field's mean plane / the tube's end wall is z = this.
@@ -476,6 +480,8 @@ class SyntheticScene:
         rays = np.stack([(u - kk[0, 2]) / kk[0, 0], (v - kk[1, 2]) / kk[1, 1], np.ones_like(u, dtype=float)], -1)
         # All per-pixel tensors are channels-first (C, N): contiguous rows make the elementwise work fast.
         self._rays = torch.tensor(rays.reshape(-1, 3).T.copy(), dtype=torch.float32)  # (3, N)
+        self._ray_len = self._rays.norm(dim=0, keepdim=True)  # (1, N)
+        self._unit_rays = self._rays / self._ray_len
         half_diag = np.hypot(config.width / 2, config.height / 2)
         radius2 = ((u + 0.5 - config.width / 2) ** 2 + (v + 0.5 - config.height / 2) ** 2) / half_diag**2
         self._vignette = torch.tensor((1.0 - config.vignetting * radius2).reshape(1, -1), dtype=torch.float32)
@@ -499,6 +505,11 @@ class SyntheticScene:
         steps = np.linalg.norm(np.diff(pos, axis=0), axis=1).mean() if n > 1 else 0.0
         pos *= tr.speed_mm_per_frame / steps if steps > 0 else 0.0
         pos -= pos.mean(axis=0)
+        # Keep the camera at least _CLEARANCE_MM in front of the surface's highest point (a shift, so
+        # the speed stays exact).
+        limit = self.surface_distance_mm - self._h_bound - _CLEARANCE_MM
+        if pos[:, 2].max() > limit:
+            pos[:, 2] -= pos[:, 2].max() - limit
         if tube:
             lateral = np.linalg.norm(pos[:, :2], axis=1).max()
             limit = 0.35 * sc.tube_radius_mm * (1 - sc.tube_bump)
@@ -535,10 +546,19 @@ class SyntheticScene:
 
     # ----------------------------------------------------------------- geometry
     # Shapes: origin (3, 1), dirs (3, N) with camera-frame z = 1, t (N,), points (3, N), normals (3, N).
+    def _buffer(self, name: str, rows: int, cols: int) -> torch.Tensor:
+        # Large intermediates are reused across frames: a fresh 10 MB tensor per operation costs more
+        # in page faults than the arithmetic itself.
+        buf = self._buffers.get(name)
+        if buf is None or buf.shape != (rows, cols):
+            buf = self._buffers[name] = torch.empty(rows, cols)
+        return buf
+
     def _height(self, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        phase = torch.addmm(self._h_phi, self._h_k, xy)  # (M, N)
-        h = (self._h_a @ torch.sin(phase)).squeeze(0)
-        grad = self._h_ak @ torch.cos(phase)  # (2, N)
+        m, n = self._h_k.shape[0], xy.shape[1]
+        phase = torch.mm(self._h_k, xy, out=self._buffer("h_phase", m, n)).add_(self._h_phi)  # (M, N)
+        h = (self._h_a @ torch.sin(phase, out=self._buffer("h_sin", m, n))).squeeze(0)
+        grad = self._h_ak @ torch.cos(phase, out=self._buffer("h_cos", m, n))  # (2, N)
         return h, grad
 
     def _cast_heightfield(
@@ -637,11 +657,13 @@ class SyntheticScene:
         """(3, N) linear albedo at surface points p (3, N) with pixel footprints (N,) in mm."""
         tx = self.config.texture
         m = tx.modes_per_field
-        s = torch.sin(torch.addmm(self._x_phi, self._x_k, p))  # (5m, N)
+        n = p.shape[1]
+        s = torch.mm(self._x_k, p, out=self._buffer("x_phase", 5 * m, n)).add_(self._x_phi).sin_()  # (5m, N)
         raw = self._x_mix @ s  # (5, N) unit-variance fields
         # Gaussian pre-filter of the fine sinusoids (small vessels, grain) over the pixel footprint,
         # against aliasing; the coarse fields never alias at 30-150 mm.
-        att = torch.exp(self._x_fine_k2 * footprint.square())  # (2m, N)
+        att = torch.mul(self._x_fine_k2, footprint.square(), out=self._buffer("x_att", 2 * m, n))
+        att.clamp_min_(_EXP_FLOOR).exp_()  # (2m, N)
         grain = self._x_mix[4:5, 4 * m :] @ (s[4 * m :] * att[m:])
         small_contrast = self._x_mean @ att[:m]
         blotch, fatf, large_f, small_f = raw[0:1], raw[1:2], raw[2:3], raw[3:4]
@@ -649,8 +671,8 @@ class SyntheticScene:
         albedo = torch.lerp(albedo, self._dark, torch.sigmoid(2.5 * (blotch - 1.0)) * tx.blotch_strength)
         if tx.fat_fraction > 0:
             albedo = torch.lerp(albedo, self._fat, torch.sigmoid(5.0 * (fatf - self._fat_threshold)))
-        large = torch.exp(-((large_f / 0.16) ** 2))
-        small = 0.6 * torch.exp(-((small_f / 0.12) ** 2)) * small_contrast
+        large = torch.exp(-((large_f / 0.16) ** 2).clamp_max_(-_EXP_FLOOR))
+        small = 0.6 * torch.exp(-((small_f / 0.12) ** 2).clamp_max_(-_EXP_FLOOR)) * small_contrast
         vessel = (tx.vessel_strength * torch.maximum(large, small)).clamp(0, 1)
         albedo = torch.lerp(albedo, self._vessel, vessel)
         return (albedo * (1 + tx.grain_strength * grain)).clamp(0, 1)
@@ -672,18 +694,25 @@ class SyntheticScene:
             else:
                 depth, normal = self._cast_tube(origin, dirs)
             p = origin + depth * dirs
-            view, _ = _normalise(origin - p)
-            light_pos = origin + rot @ torch.tensor(cfg.light.offset_mm, dtype=torch.float32)[:, None]
-            light_dir, dist_light = _normalise(light_pos - p)
-            n_dot_v = _dot(normal, view).squeeze(0).abs().clamp_min(0.25)
-            footprint = depth / float(cfg.K[0, 0]) / n_dot_v
-            albedo = self._albedo(p, footprint)
+            # The view direction does not depend on the hit: -R r / |r|; the camera distance is depth |r|.
+            view = -(rot @ self._unit_rays)
             lc = cfg.light
+            n_dot_v = _dot(normal, view)
+            if any(lc.offset_mm):
+                light_pos = origin + rot @ torch.tensor(lc.offset_mm, dtype=torch.float32)[:, None]
+                light_dir, dist_light = _normalise(light_pos - p)
+                diffuse = _dot(normal, light_dir).clamp_min(0)
+                half, _ = _normalise(light_dir + view)
+                n_dot_h = _dot(normal, half).clamp_min(1e-30)
+            else:  # light at the camera centre: light direction = view = half vector
+                dist_light = depth * self._ray_len
+                diffuse = n_dot_v.clamp_min(0)
+                n_dot_h = n_dot_v.clamp_min(1e-30)
+            footprint = depth / float(cfg.K[0, 0]) / n_dot_v.squeeze(0).abs().clamp_min(0.25)
+            albedo = self._albedo(p, footprint)
             # Point light: inverse-square falloff, Lambertian + Blinn-Phong (highlights), ambient.
             falloff = (self._light_reference / dist_light.clamp_min(1e-3)) ** 2
-            diffuse = _dot(normal, light_dir).clamp_min(0)
-            half, _ = _normalise(light_dir + view)
-            spec = _dot(normal, half).clamp_min(0) ** lc.shininess
+            spec = torch.exp((lc.shininess * n_dot_h.log()).clamp_min_(_EXP_FLOOR))
             radiance = albedo * (lc.ambient + lc.diffuse * diffuse * falloff) + lc.specular * spec * falloff
             linear = (lc.power * radiance * self._vignette).clamp(0, 1)
             image = linear ** (1.0 / lc.gamma)
