@@ -62,11 +62,12 @@ def main() -> None:
         )
         synthetic = build_train_dataset("synthetic", root, height=args.height, width=args.width)
         rate = samples_per_second(synthetic, batch_size=args.batch_size, workers=args.workers, batches=args.batches)
-        print(f"synthetic loader: {rate:.1f} samples/s ({args.workers} workers, batch {args.batch_size}, 3 frames each)")
+        setup = f"{args.workers} workers, batch {args.batch_size}, 3 frames each"
+        print(f"synthetic loader: {rate:.1f} samples/s ({setup})")
         folder = root / "dataset1" / "keyframe1" / "image_02" / "data"
         frames = build_train_dataset("folder", folder, height=args.height, width=args.width)
         rate = samples_per_second(frames, batch_size=args.batch_size, workers=args.workers, batches=args.batches)
-        print(f"folder loader: {rate:.1f} samples/s ({args.workers} workers, batch {args.batch_size}, 3 frames each)")
+        print(f"folder loader: {rate:.1f} samples/s ({setup})")
     finally:
         if not args.output:
             shutil.rmtree(root.parent, ignore_errors=True)

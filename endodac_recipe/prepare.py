@@ -39,9 +39,14 @@ def build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--frames", type=int, default=defaults.num_frames, help="total frames (default %(default)s)")
     syn.add_argument("--seed", type=int, default=defaults.seed, help="random seed (default %(default)s)")
     syn.add_argument("--sequences", type=int, default=defaults.num_sequences, help="sequences (default %(default)s)")
-    syn.add_argument("--val-sequences", type=int, default=defaults.val_sequences, help="val sequences (default %(default)s)")
     syn.add_argument(
-        "--test-sequences", type=int, default=defaults.test_sequences, help="test / pose sequences, 0-2 (default %(default)s)"
+        "--val-sequences", type=int, default=defaults.val_sequences, help="val sequences (default %(default)s)"
+    )
+    syn.add_argument(
+        "--test-sequences",
+        type=int,
+        default=defaults.test_sequences,
+        help="test / pose sequences, 0-2 (default %(default)s)",
     )
     syn.add_argument("--width", type=int, default=defaults.width, help="frame width (default %(default)s)")
     syn.add_argument("--height", type=int, default=defaults.height, help="frame height (default %(default)s)")
@@ -52,8 +57,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=defaults.scene_points,
         help="write scene_points TIFFs for every frame or only val/test sequences (default %(default)s)",
     )
-    syn.add_argument("--noise", type=float, default=defaults.noise_std, help="noise std on [0, 1] (default %(default)s)")
-    syn.add_argument("--vignetting", type=float, default=defaults.vignetting, help="corner darkening (default %(default)s)")
+    syn.add_argument(
+        "--noise", type=float, default=defaults.noise_std, help="noise std on [0, 1] (default %(default)s)"
+    )
+    syn.add_argument(
+        "--vignetting", type=float, default=defaults.vignetting, help="corner darkening (default %(default)s)"
+    )
     syn.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it is not empty")
     sca = sub.add_parser(
         "scared",

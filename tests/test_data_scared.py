@@ -12,6 +12,8 @@ import tifffile
 import torch
 from PIL import Image
 
+from torch.utils.data import DataLoader
+
 from endodac_recipe.data import (
     SCARED_NORMALIZED_K,
     DataError,
@@ -19,6 +21,8 @@ from endodac_recipe.data import (
     build_depth_eval_dataset,
     build_pose_eval_dataset,
     build_train_dataset,
+    collate_depth_eval,
+    collate_pose_pairs,
     export_gt_depths,
     export_gt_poses,
 )
@@ -129,6 +133,17 @@ def test_pose_pairs_and_exports(scared_root: Path) -> None:
     depths = np.load(path)["data"]
     assert depths.shape == (3, H, W) and depths.dtype == np.float32
     assert [float(d[5, 5]) for d in depths] == [23.0, 22.0, 21.0]  # test_files order, frame - 1
+
+
+def test_evaluation_batches(scared_root: Path) -> None:
+    depth_ds = build_depth_eval_dataset("scared", scared_root, height=12, width=16)
+    batch = next(iter(DataLoader(depth_ds, batch_size=2, collate_fn=collate_depth_eval)))
+    assert batch.image.shape == (2, 3, 12, 16) and len(batch) == 2
+    assert [d.shape for d in batch.depth_gt] == [(H, W), (H, W)] and batch.names == ["dataset2/keyframe4 4", "dataset1/keyframe1 3"]
+    pose_ds = build_pose_eval_dataset("scared", scared_root, height=12, width=16)
+    pairs = next(iter(DataLoader(pose_ds, batch_size=3, collate_fn=collate_pose_pairs)))
+    assert pairs.target.shape == pairs.source.shape == (3, 3, 12, 16) and pairs.pose_gt.shape == (3, 4, 4)
+    np.testing.assert_allclose(pairs.pose_gt[1].numpy(), pose_ds.poses_gt[1])
 
 
 def test_missing_neighbour_frame_names_file_and_line(scared_root: Path) -> None:

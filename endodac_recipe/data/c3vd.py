@@ -83,7 +83,9 @@ class C3VDDepthEvalDataset(Dataset[DepthEvalSample]):
         if missing:
             raise DataError("\n".join(missing[:5]) + f"\n({len(missing)} frame(s) without depth; restore them.)")
         if not self.items:
-            raise DataError(f"no C3VD frames under {self.root}: expected <video>/<idx>_color.png with <idx>_depth.tiff.")
+            raise DataError(
+                f"no C3VD frames under {self.root}: expected <video>/<idx>_color.png with <idx>_depth.tiff."
+            )
 
     def __len__(self) -> int:
         return len(self.items)
@@ -94,11 +96,14 @@ class C3VDDepthEvalDataset(Dataset[DepthEvalSample]):
         depth = read_c3vd_depth(item.depth)
         if depth.shape != (img.height, img.width):
             raise DataError(
-                f"{item.depth}: depth is {depth.shape[1]}x{depth.shape[0]} but {item.image} is {img.width}x{img.height}."
+                f"{item.depth}: depth is {depth.shape[1]}x{depth.shape[0]} but {item.image} is "
+                f"{img.width}x{img.height}."
             )
         left, top, right, bottom = C3VD_CROP_BOX
         if img.width < right or img.height < bottom:
-            raise DataError(f"{item.image}: C3VD frames are cropped to {C3VD_CROP_BOX} but this one is {img.width}x{img.height}.")
+            raise DataError(
+                f"{item.image}: C3VD frames are cropped to {C3VD_CROP_BOX} but this one is {img.width}x{img.height}."
+            )
         img = crop_image(img, C3VD_CROP_BOX)
         depth = depth[top:bottom, left:right]
         return DepthEvalSample(

@@ -30,7 +30,6 @@ __all__ = [
     "check_crop",
     "crop_normalized_K",
     "k_tuple",
-    "records_problems",
     "validate_frame_ids",
 ]
 
@@ -287,19 +286,6 @@ class TrainFrameDataset(Dataset[TrainSample]):
             index=index,
             name=rec.name,
         )
-
-
-def records_problems(records: Sequence[FrameRecord], index: FileIndex) -> tuple[list[FrameRecord], list[str]]:
-    """Split records into those whose files all exist and messages for the others."""
-    ok: list[FrameRecord] = []
-    problems: list[str] = []
-    for rec in records:
-        missing = [p for p in rec.paths if not index.exists(p)]
-        if missing:
-            problems.append(f"{rec.origin}: sample {rec.name!r} needs {missing[0]}, which does not exist.")
-        else:
-            ok.append(rec)
-    return ok, problems
 
 
 def k_tuple(normalized_K: np.ndarray) -> tuple[float, ...]:

@@ -102,7 +102,8 @@ class HamlynDepthEvalDataset(Dataset[DepthEvalSample]):
         )
         if not self.items:
             raise DataError(
-                f"no Hamlyn frames under {self.root}: expected rectifiedXX/image01/*.jpg with rectifiedXX/depth01/*.png."
+                f"no Hamlyn frames under {self.root}: expected rectifiedXX/image01/*.jpg with "
+                "rectifiedXX/depth01/*.png."
             )
 
     @staticmethod

@@ -24,7 +24,7 @@ import torch
 from torch.utils.data import Dataset
 
 from .errors import DataError, raise_or_warn_problems
-from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple, records_problems, validate_frame_ids
+from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple, validate_frame_ids
 from .images import image_size, load_rgb, pil_to_tensor, read_scene_points_depth, resize_lanczos
 from .samples import SCARED_NORMALIZED_K, DepthEvalSample, PosePairSample, as_normalized_K
 
@@ -142,7 +142,10 @@ def find_split_file(root: Path | str, split: str, splits_dir: Path | str | None 
     if Path(split).suffix == ".txt" and Path(split).is_file():
         return Path(split)
     name = SPLIT_FILE_NAMES.get(split, split if split.endswith(".txt") else f"{split}_files.txt")
-    candidates = [Path(splits_dir)] if splits_dir is not None else [Path(root) / "splits", Path(root) / "splits" / "endovis"]
+    if splits_dir is not None:
+        candidates = [Path(splits_dir)]
+    else:
+        candidates = [Path(root) / "splits", Path(root) / "splits" / "endovis"]
     for folder in candidates:
         if (folder / name).is_file():
             return folder / name
@@ -485,7 +488,8 @@ def _write_npz_streaming(path: Path, shape: tuple[int, ...], chunks, compress: b
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
     with zipfile.ZipFile(tmp, "w", compression=method, compresslevel=1 if compress else None, allowZip64=True) as zf:
         with zf.open("data.npy", "w", force_zip64=True) as f:
-            header = {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)), "fortran_order": False, "shape": shape}
+            descr = np.lib.format.dtype_to_descr(np.dtype(np.float32))
+            header = {"descr": descr, "fortran_order": False, "shape": shape}
             np.lib.format.write_array_header_2_0(f, header)
             for chunk in chunks:
                 f.write(np.ascontiguousarray(chunk, dtype=np.float32).tobytes())

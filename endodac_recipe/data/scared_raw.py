@@ -145,7 +145,10 @@ def _copy_members(source: Path, pattern: re.Pattern[str], output_dir: Path) -> i
             for member in tar:
                 name = Path(member.name).name
                 if member.isfile() and pattern.match(name):
-                    with tar.extractfile(member) as src, open(output_dir / name, "wb") as dst:  # type: ignore[union-attr]
+                    src = tar.extractfile(member)
+                    if src is None:
+                        continue
+                    with src, open(output_dir / name, "wb") as dst:
                         shutil.copyfileobj(src, dst)
                     count += 1
     except (tarfile.TarError, OSError, EOFError) as exc:
@@ -215,14 +218,17 @@ def prepare_scared(
         ):
             src = _source(kf.data_dir, name)
             if src is None:
-                warnings.warn(f"{kf.data_dir}: no {name}.tar.gz or {name}/; {kf.folder} has no {name}.", DataWarning, stacklevel=2)
+                warnings.warn(
+                    f"{kf.data_dir}: no {name}.tar.gz or {name}/; {kf.folder} has no {name}.", DataWarning, stacklevel=2
+                )
                 counts[name] = 0
                 continue
             counts[name] = _copy_members(src, pattern, sub)
         for name, n in counts.items():
             if n and n != frames:
                 warnings.warn(
-                    f"{kf.folder}: {frames} video frames but {n} {name} files; frames without them cannot be evaluated.",
+                    f"{kf.folder}: {frames} video frames but {n} {name} files; frames without them cannot be "
+                    "evaluated.",
                     DataWarning,
                     stacklevel=2,
                 )
@@ -281,7 +287,8 @@ def _export(root: Path, splits: Path) -> list[Path]:
         missing = [p for p in needed if not index.exists(p)]
         if missing:
             warnings.warn(
-                f"{path}: {len(missing)} of {len(lines)} lines need files that are not in {root} (first: {missing[0]}); "
+                f"{path}: {len(missing)} of {len(lines)} lines need files that are not in {root} "
+                f"(first: {missing[0]}); "
                 "not exporting its ground truth. Convert the missing keyframes first.",
                 DataWarning,
                 stacklevel=3,

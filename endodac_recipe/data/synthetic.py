@@ -156,7 +156,8 @@ class TextureConfig:
     def __post_init__(self) -> None:
         for name in ("base_color", "dark_color", "fat_color", "vessel_color"):
             setattr(self, name, _color(getattr(self, name), f"TextureConfig.{name}"))
-        for name in ("blotch_wavelength_mm", "vessel_wavelength_mm", "small_vessel_wavelength_mm", "grain_wavelength_mm"):
+        for name in ("blotch", "vessel", "small_vessel", "grain"):
+            name = f"{name}_wavelength_mm"
             setattr(self, name, _pair(getattr(self, name), f"TextureConfig.{name}"))
         if not 0 <= self.fat_fraction < 0.5:
             raise ValueError(f"TextureConfig.fat_fraction must be in [0, 0.5), got {self.fat_fraction}.")
@@ -190,7 +191,9 @@ class LightConfig:
         if len(self.offset_mm) != 3:
             raise ValueError(f"LightConfig.offset_mm must have 3 values, got {self.offset_mm}.")
         if self.reference_distance_mm is not None and self.reference_distance_mm <= 0:
-            raise ValueError(f"LightConfig.reference_distance_mm must be > 0 or None, got {self.reference_distance_mm}.")
+            raise ValueError(
+                f"LightConfig.reference_distance_mm must be > 0 or None, got {self.reference_distance_mm}."
+            )
         if self.power <= 0 or self.gamma <= 0 or self.shininess <= 0:
             raise ValueError("LightConfig power, gamma and shininess must be > 0.")
         if min(self.ambient, self.diffuse, self.specular) < 0:
@@ -249,7 +252,13 @@ class SyntheticConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
 
     def __post_init__(self) -> None:
-        for name, cls in (("surface", SurfaceConfig), ("texture", TextureConfig), ("light", LightConfig), ("trajectory", TrajectoryConfig)):
+        nested = (
+            ("surface", SurfaceConfig),
+            ("texture", TextureConfig),
+            ("light", LightConfig),
+            ("trajectory", TrajectoryConfig),
+        )
+        for name, cls in nested:
             value = getattr(self, name)
             if isinstance(value, dict):
                 setattr(self, name, cls(**value))
@@ -282,7 +291,11 @@ class SyntheticConfig:
     def K(self) -> np.ndarray:
         """(3, 3) float64 pixel intrinsics at (height, width)."""
         return np.array(
-            [[self.fx * self.width, 0.0, self.cx * self.width], [0.0, self.fy * self.height, self.cy * self.height], [0.0, 0.0, 1.0]]
+            [
+                [self.fx * self.width, 0.0, self.cx * self.width],
+                [0.0, self.fy * self.height, self.cy * self.height],
+                [0.0, 0.0, 1.0],
+            ]
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -785,7 +798,8 @@ def _render_chunk(root: str, config: SyntheticConfig, chunk: _Chunk) -> int:
     scene = SyntheticScene(config, (config.seed, chunk.number), chunk.length)
     for i in range(chunk.start, chunk.stop):
         frame = scene.render(scene.camera_to_scene(i), (config.seed, chunk.number, 1, i))
-        Image.fromarray(frame.image).save(image_path(root, chunk.folder, i + 1), compress_level=config.png_compress_level)
+        png = image_path(root, chunk.folder, i + 1)
+        Image.fromarray(frame.image).save(png, compress_level=config.png_compress_level)
         frame_data_path(root, chunk.folder, i + 1).write_text(_frame_json(config, scene.world_to_camera(i), i))
         if chunk.with_points:
             # Interleaved RGB-style samples, as SCARED's files (OpenCV then reads them as Z, Y, X).
@@ -816,7 +830,8 @@ def generate_synthetic_dataset(
         overwrite: replace a non-empty ``output``.
         progress: print frames and frames/s to stderr.
         workers: rendering processes (spawned; each with one torch thread). None: one per CPU core,
-            capped by the number of chunks; small jobs (< 100 frames) render in-process; 0: render in this process with its own threads.
+            capped by the number of chunks, and in-process for small jobs (< 100 frames); 0: render in
+            this process with its own threads.
 
     Raises:
         DataError: ``output`` exists and is not empty (pass ``overwrite=True`` to replace it).
@@ -825,7 +840,9 @@ def generate_synthetic_dataset(
     root = Path(output)
     if root.exists() and any(root.iterdir()):
         if not overwrite:
-            raise DataError(f"{root} exists and is not empty; pass overwrite=True (--overwrite) or choose another folder.")
+            raise DataError(
+                f"{root} exists and is not empty; pass overwrite=True (--overwrite) or choose another folder."
+            )
         shutil.rmtree(root)
     root.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()

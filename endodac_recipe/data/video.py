@@ -203,7 +203,9 @@ def _build(
     known = intrinsics is not None
     k = as_normalized_K(intrinsics) if known else SCARED_NORMALIZED_K
     records, problems, size, total = _sequence_records(sequences, ids, stride, k_tuple(k))
-    raise_or_warn_problems(problems, total=max(total, 1), what=what, skip_bad=skip_bad, fix="Fix or remove these files.")
+    raise_or_warn_problems(
+        problems, total=max(total, 1), what=what, skip_bad=skip_bad, fix="Fix or remove these files."
+    )
     if not records:
         raise DataError(f"{what}: no usable samples (frame_ids {ids}, stride {stride}).")
     return TrainFrameDataset(
