@@ -8,7 +8,7 @@ times H // 2^s (spec §1.6).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -144,31 +144,25 @@ class TrainBatch:
         images = self.color_aug if augmented else self.color
         return images[:, self.frame_ids.index(frame_id)]
 
-    def to(self, device: torch.device | str, non_blocking: bool = False) -> TrainBatch:
-        """A copy with every tensor on ``device``."""
+    def _map(self, fn: Callable[[Tensor], Tensor]) -> TrainBatch:
         return TrainBatch(
             frame_ids=self.frame_ids,
-            color=self.color.to(device, non_blocking=non_blocking),
-            color_aug=self.color_aug.to(device, non_blocking=non_blocking),
-            K=self.K.to(device, non_blocking=non_blocking),
-            inv_K=self.inv_K.to(device, non_blocking=non_blocking),
+            color=fn(self.color),
+            color_aug=fn(self.color_aug),
+            K=fn(self.K),
+            inv_K=fn(self.inv_K),
             intrinsics_known=self.intrinsics_known,
-            index=self.index.to(device, non_blocking=non_blocking),
+            index=fn(self.index),
             names=list(self.names),
         )
 
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> TrainBatch:
+        """A copy with every tensor on ``device``."""
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
+
     def pin_memory(self) -> TrainBatch:
         """Used by ``DataLoader(pin_memory=True)``."""
-        return TrainBatch(
-            frame_ids=self.frame_ids,
-            color=self.color.pin_memory(),
-            color_aug=self.color_aug.pin_memory(),
-            K=self.K.pin_memory(),
-            inv_K=self.inv_K.pin_memory(),
-            intrinsics_known=self.intrinsics_known,
-            index=self.index.pin_memory(),
-            names=list(self.names),
-        )
+        return self._map(lambda t: t.pin_memory())
 
 
 def collate_train(samples: Sequence[TrainSample]) -> TrainBatch:

@@ -223,6 +223,22 @@ def _folder_K(root: Path, line: SplitLine, cache: dict[str, np.ndarray]) -> np.n
     return cache[line.folder]
 
 
+def _open_split(root: Path | str, split: str, splits_dir: Path | str | None) -> tuple[Path, Path, list[SplitLine]]:
+    """(root, split file, its lines), with clear errors for a missing root or an empty split."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DataError(f"data root {root} does not exist.")
+    split_file = find_split_file(root, split, splits_dir)
+    lines = read_split_file(split_file)
+    if not lines:
+        raise DataError(f"split file {split_file} has no lines.")
+    return root, split_file, lines
+
+
+def _eval_K(root: Path, line: SplitLine, from_frame_data: bool) -> np.ndarray:
+    return _folder_K(root, line, {}) if from_frame_data else SCARED_NORMALIZED_K.copy()
+
+
 def build_scared_train_dataset(
     root: Path | str,
     *,
@@ -249,16 +265,10 @@ def build_scared_train_dataset(
     Raises:
         DataError: a split line names a frame (or neighbour) that does not exist, naming file and line.
     """
-    root = Path(root)
-    if not root.is_dir():
-        raise DataError(f"data root {root} does not exist.")
     ids = validate_frame_ids(frame_ids)
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}.")
-    split_file = find_split_file(root, split, splits_dir)
-    lines = read_split_file(split_file)
-    if not lines:
-        raise DataError(f"split file {split_file} has no lines.")
+    root, split_file, lines = _open_split(root, split, splits_dir)
     fixed_K = as_normalized_K(intrinsics) if intrinsics is not None else SCARED_NORMALIZED_K
     index = FileIndex()
     k_cache: dict[str, np.ndarray] = {}
@@ -340,14 +350,8 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
         splits_dir: Path | str | None = None,
         intrinsics_from_frame_data: bool = False,
     ) -> None:
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise DataError(f"data root {self.root} does not exist.")
+        self.root, self.split_file, self.lines = _open_split(root, split, splits_dir)
         self.height, self.width = int(height), int(width)
-        self.split_file = find_split_file(self.root, split, splits_dir)
-        self.lines = read_split_file(self.split_file)
-        if not self.lines:
-            raise DataError(f"split file {self.split_file} has no lines.")
         index = FileIndex()
         problems = []
         for line in self.lines:
@@ -365,10 +369,7 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
             skip_bad=False,
             fix="Fix the split file or restore the missing files.",
         )
-        if intrinsics_from_frame_data:
-            self.normalized_K: np.ndarray | None = _folder_K(self.root, self.lines[0], {})
-        else:
-            self.normalized_K = SCARED_NORMALIZED_K.copy()
+        self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
 
     def __len__(self) -> int:
         return len(self.lines)
@@ -421,14 +422,8 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
         splits_dir: Path | str | None = None,
         intrinsics_from_frame_data: bool = False,
     ) -> None:
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise DataError(f"data root {self.root} does not exist.")
+        self.root, self.split_file, self.lines = _open_split(root, sequence, splits_dir)
         self.height, self.width = int(height), int(width)
-        self.split_file = find_split_file(self.root, sequence, splits_dir)
-        self.lines = read_split_file(self.split_file)
-        if not self.lines:
-            raise DataError(f"split file {self.split_file} has no lines.")
         index = FileIndex()
         problems = []
         poses = []
@@ -455,10 +450,7 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
             fix="Fix the split file or restore the missing files.",
         )
         self.poses_gt = np.stack(poses)
-        if intrinsics_from_frame_data:
-            self.normalized_K: np.ndarray | None = _folder_K(self.root, self.lines[0], {})
-        else:
-            self.normalized_K = SCARED_NORMALIZED_K.copy()
+        self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
 
     def __len__(self) -> int:
         return len(self.lines)
