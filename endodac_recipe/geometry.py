@@ -475,10 +475,12 @@ def occlusion_mask_from_flow(flow: Tensor, threshold: float = 0.95) -> Occlusion
     indices, weights = [], []
     for cx in (x0, x0 + 1):
         for cy in (y0, y0 + 1):
+            # Non-finite flow (a diverging run) lands nowhere; the trainer reports the NaN loss.
             inside = (cx >= 0) & (cx <= w - 1) & (cy >= 0) & (cy <= h - 1)
             weight = (1 - (x - cx).abs()) * (1 - (y - cy).abs())
             weights.append(torch.where(inside, weight, torch.zeros_like(weight)))
-            indices.append((cy.clamp(0, h - 1) * w + cx.clamp(0, w - 1)).long())
+            index = cy.clamp(0, h - 1) * w + cx.clamp(0, w - 1)
+            indices.append(torch.where(inside, index, torch.zeros_like(index)).long())
     occupancy = flow.new_zeros(b, h * w).scatter_add(1, torch.cat(indices, 1), torch.cat(weights, 1))
     occupancy = occupancy.view(b, 1, h, w)
     return OcclusionResult(mask=(occupancy > threshold).to(flow.dtype), occupancy=occupancy)

@@ -1,0 +1,252 @@
+"""The EndoDAC system: DepthNet + Pose-Intrinsics net (+ lighting modules) and the self-supervised objective.
+
+One ``nn.Module`` holds every network so that accelerate / DDP wrap them together; its ``forward``
+computes one stage of the reference's alternating scheme (spec §4.5):
+
+* ``stage="flow"``: the optical-flow ("position") network's loss L0 (registration vs the refined target,
+  plus flow smoothness); the appearance-flow network runs without gradient;
+* ``stage="main"``: the depth / pose / intrinsics / appearance-flow loss L; the optical flow runs
+  without gradient.
+
+Paper §2: ``I_{s→t} = π(z, K, R, t, I_s)`` and the photometric + edge-aware losses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, Optional
+
+import dvlora
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from endodac_recipe.config import TrainConfig
+from endodac_recipe.data.samples import TrainBatch
+from endodac_recipe.geometry import disp_to_depth, warp_image
+from endodac_recipe.losses import (
+    LightingTerms,
+    LossWeights,
+    MainLossBreakdown,
+    PositionLossBreakdown,
+    ReprojectionTerms,
+    main_loss,
+    main_loss_without_lighting,
+    position_loss,
+)
+from endodac_recipe.models import DepthNet, apply_dvlora, build_depth_net, load_depth_anything
+from endodac_recipe.models.lighting import AppearanceFlowNet, OpticalFlowNet, compute_lighting_terms, upsample_to
+from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
+
+Stage = Literal["flow", "main"]
+NUM_SCALES = 4
+
+
+@dataclass
+class StageOutput:
+    """What one stage computed: the loss to back-propagate, its terms, and detached images for logging.
+
+    Attributes:
+        loss: scalar.
+        breakdown: the weighted terms (:class:`MainLossBreakdown` or :class:`PositionLossBreakdown`).
+        disparity: (B, 1, H, W) scale-0 disparity in (0, 1) (main stage only).
+        K: (B, 4, 4) pixel intrinsics used to warp (main stage only), for logging fx, fy, cx, cy.
+        warped: (B, 3, H, W) scale-0 reconstruction of the target from each source frame (main stage).
+    """
+
+    loss: Tensor
+    breakdown: MainLossBreakdown | PositionLossBreakdown
+    disparity: Optional[Tensor] = None
+    K: Optional[Tensor] = None
+    warped: list[Tensor] = field(default_factory=list)
+
+
+class _NoGrad(nn.Module):
+    """Runs a network without building a graph (the frozen network of a stage)."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        object.__setattr__(self, "net", net)  # not registered: no second copy of its parameters
+
+    def forward(self, *args: Tensor) -> object:
+        with torch.no_grad():
+            return self.net(*args)
+
+
+def image_pyramid(image: Tensor, num_scales: int = NUM_SCALES) -> tuple[Tensor, ...]:
+    """color(0, s) for s = 0..S-1: each scale halves the previous one with an antialiased bilinear filter.
+
+    (B, 3, H, W) → S tensors (B, 3, H/2^s, W/2^s). The reference resamples each scale from the previous
+    one with PIL's LANCZOS; an antialiased bilinear filter is the tensor-side equivalent used here.
+    """
+    levels = [image]
+    h, w = image.shape[-2:]
+    for s in range(1, num_scales):
+        levels.append(F.interpolate(levels[-1], size=(h // 2**s, w // 2**s), mode="bilinear", antialias=True, align_corners=False))
+    return tuple(levels)
+
+
+class EndoDACSystem(nn.Module):
+    """All networks of a run. ``forward(batch, stage)`` returns a :class:`StageOutput`.
+
+    Args:
+        depth: the (adapted) DepthNet; called as ``depth(images, mode="multiscale")``.
+        pose: the Pose-Intrinsics net.
+        position, transform: the optical-flow and appearance-flow networks, or None (lighting off).
+        learn_intrinsics: warp with the predicted K (else the batch's K at scale 0).
+        weights: loss weights; min_depth / max_depth: the disparity parameterisation.
+    """
+
+    def __init__(
+        self,
+        depth: nn.Module,
+        pose: PoseIntrinsicsNet,
+        position: Optional[OpticalFlowNet],
+        transform: Optional[AppearanceFlowNet],
+        *,
+        learn_intrinsics: bool = True,
+        weights: LossWeights = LossWeights(),
+        min_depth: float = 0.1,
+        max_depth: float = 150.0,
+    ) -> None:
+        super().__init__()
+        if (position is None) != (transform is None):
+            raise ValueError("the lighting modules come as a pair: give both position and transform, or neither")
+        self.depth = depth
+        self.pose = pose
+        self.position = position
+        self.transform = transform
+        self.learn_intrinsics = learn_intrinsics
+        self.weights = weights
+        self.min_depth = min_depth
+        self.max_depth = max_depth
+
+    @property
+    def lighting(self) -> bool:
+        return self.position is not None
+
+    def set_stage_modes(self, stage: Stage) -> None:
+        """Train mode for the stage's trained networks, eval mode (BatchNorm statistics) for the rest."""
+        self.train()
+        if self.lighting:
+            frozen = [self.depth, self.pose, self.transform] if stage == "flow" else [self.position]
+            for module in frozen:
+                module.eval()
+
+    def forward(self, batch: TrainBatch, stage: Stage = "main") -> StageOutput:
+        if stage == "flow":
+            return self._flow_stage(batch)
+        if stage != "main":
+            raise ValueError(f"stage must be 'flow' or 'main', got {stage!r}")
+        return self._main_stage(batch)
+
+    def _sources(self, batch: TrainBatch) -> list[int]:
+        return [f for f in batch.frame_ids if f != 0]
+
+    def _lighting_terms(self, batch: TrainBatch, stage: Stage) -> list[LightingTerms]:
+        assert self.position is not None and self.transform is not None
+        position = self.position if stage == "flow" else _NoGrad(self.position)
+        transform = _NoGrad(self.transform) if stage == "flow" else self.transform
+        target, target_aug = batch.frame(0), batch.frame(0, augmented=True)
+        return [
+            compute_lighting_terms(
+                position, transform, target, batch.frame(f), target_aug=target_aug, source_aug=batch.frame(f, augmented=True)
+            )
+            for f in self._sources(batch)
+        ]
+
+    def _flow_stage(self, batch: TrainBatch) -> StageOutput:
+        if not self.lighting:
+            raise ValueError("the flow stage needs the lighting modules (lighting is off)")
+        lighting = self._lighting_terms(batch, "flow")
+        breakdown = position_loss(image_pyramid(batch.frame(0)), lighting, self.weights)
+        return StageOutput(loss=breakdown.total, breakdown=breakdown)
+
+    def _main_stage(self, batch: TrainBatch) -> StageOutput:
+        target, target_aug = batch.frame(0), batch.frame(0, augmented=True)
+        h, w = target.shape[-2:]
+        disparities = self.depth(target_aug, mode="multiscale").disparities
+        depths = [disp_to_depth(upsample_to(d, h, w), self.min_depth, self.max_depth)[1] for d in disparities]
+        warped: list[tuple[Tensor, ...]] = []
+        used_K = None
+        for f in self._sources(batch):
+            out = self.pose(batch.frame(f, augmented=True), target_aug)
+            # Each pair warps with its own predicted K (the reference reuses the (+1, 0) pair's K for both).
+            K, inv_K = (out.K, out.inv_K) if self.learn_intrinsics else (batch.K[:, 0], batch.inv_K[:, 0])
+            used_K = K
+            source = batch.frame(f)
+            warped.append(tuple(warp_image(source, depth, K, inv_K, out.T).image for depth in depths))
+        reprojection = ReprojectionTerms(
+            target_pyramid=image_pyramid(target), disparities=tuple(disparities), reprojected=tuple(warped)
+        )
+        if self.lighting:
+            breakdown = main_loss(reprojection, self._lighting_terms(batch, "main"), self.weights)
+        else:
+            breakdown = main_loss_without_lighting(reprojection, self.weights)
+        return StageOutput(
+            loss=breakdown.total,
+            breakdown=breakdown,
+            disparity=disparities[0].detach(),
+            K=used_K.detach() if used_K is not None else None,
+            warped=[w_[0].detach() for w_ in warped],
+        )
+
+
+# ------------------------------------------------------------------------------------ construction
+def build_base_depth_net(config: TrainConfig) -> DepthNet:
+    """The frozen DepthNet of a run: from ``config.weights`` (a local Depth Anything file), or random."""
+    vit_size = (config.vit_height, config.vit_width)
+    with torch.random.fork_rng():  # the decoders' (and a random base's) init depend on the run's seed only
+        torch.manual_seed(config.seed)
+        if config.weights:
+            return load_depth_anything(config.weights, version=config.version, vit_size=vit_size)
+        return build_depth_net(config.backbone, config.version, vit_size=vit_size)
+
+
+def adapt_depth_net(net: DepthNet, config: TrainConfig) -> nn.Module:
+    """Apply the run's adapter to ``net``: DV-LoRA (+ ConvNeck), LoRA-equivalent, or full fine-tuning.
+
+    ``"lora"`` is DV-LoRA with u and v fixed at 1 and frozen, i.e. ``W + (alpha/r) B A`` (plain LoRA),
+    keeping ConvNeck available for the paper's ablations.
+    """
+    if config.adapter == "full":
+        return net.requires_grad_(True)
+    model = apply_dvlora(
+        net,
+        dvlora.DVLoraConfig(
+            r=config.rank, warmup_steps=config.warmup_steps, conv_neck_layers=None if config.conv_neck else []
+        ),
+    )
+    if config.adapter == "lora":
+        with torch.no_grad():
+            for module in model.modules():
+                if isinstance(module, dvlora.DVLoraLayer):
+                    for name in ("dvlora_u", "dvlora_v"):
+                        for param in getattr(module, name).values():
+                            param.fill_(1.0)
+        dvlora.set_phase(model, "lora")
+    return model
+
+
+def build_system(config: TrainConfig, base: Optional[DepthNet] = None) -> EndoDACSystem:
+    """Every network of a run, with the run's seed (random encoders unless ``config.pose_weights``)."""
+    base = base if base is not None else build_base_depth_net(config)
+    with torch.random.fork_rng():
+        torch.manual_seed(config.seed + 2)
+        depth = adapt_depth_net(base, config)
+    encoder_weights = config.pose_weights or None
+    with torch.random.fork_rng():
+        torch.manual_seed(config.seed + 1)
+        pose = PoseIntrinsicsNet(encoder_weights=encoder_weights)
+        position = OpticalFlowNet(encoder_weights=encoder_weights) if config.lighting else None
+        transform = AppearanceFlowNet(encoder_weights=encoder_weights) if config.lighting else None
+    return EndoDACSystem(
+        depth,
+        pose,
+        position,
+        transform,
+        learn_intrinsics=config.intrinsics == "learn",
+        weights=LossWeights(disparity_smoothness=config.disparity_smoothness),
+        min_depth=config.min_depth,
+        max_depth=config.max_depth,
+    )

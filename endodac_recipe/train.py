@@ -1,0 +1,102 @@
+"""``python -m endodac_recipe.train``: train EndoDAC, then evaluate and export the adapter.
+
+With no arguments it trains on the built-in synthetic endoscopy data (generated on first use) with a
+small ViT-S DepthNet at 128×160, in a few minutes on a CPU, evaluates on the synthetic test split and
+exports the adapter. ``--config run.yaml`` and one flag per option set everything else; the resolved
+config is saved as ``<output-dir>/config.yaml``. Multi-process: ``accelerate launch --num_processes 2
+-m endodac_recipe.train ...`` (the batch is split across processes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from endodac_recipe.config import TrainConfig, add_config_arguments, config_from_arguments
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m endodac_recipe.train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--config", help="YAML file of options (flags given here override it).")
+    add_config_arguments(parser)
+    return parser
+
+
+def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False) -> dict[str, Path]:
+    """Train, then (main process only) evaluate and export. Returns the paths it wrote."""
+    from accelerate import PartialState
+
+    from endodac_recipe.training import RunFiles, train
+
+    result = train(config, quiet=quiet)
+    files = RunFiles(result.run_dir)
+    written: dict[str, Path] = {"run": files.root, "config": files.config, "checkpoint": files.checkpoint,
+                                "tensorboard": files.tensorboard}
+    if not PartialState().is_main_process:
+        return written
+    print(
+        f"trained {result.steps} steps in {result.seconds:.0f} s; phase {result.phase}; photometric loss "
+        f"{result.photometric_start:.4f} -> {result.photometric_end:.4f}"
+    )
+    metrics = None
+    if config.evaluate:
+        metrics = _evaluate_after_training(config, files, written)
+    if config.export:
+        from endodac_recipe.exporting import export_run, print_sizes
+
+        written["export"] = export_run(files.root, files.export, merge=False, metrics=metrics, command=command)
+        print(f"exported the adapter to {written['export']}:")
+        print_sizes(written["export"])
+    print("\nwhere everything went:")
+    for name, path in written.items():
+        print(f"  {name:12s} {path}")
+    return written
+
+
+def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path]) -> Optional[dict]:
+    import json
+
+    from endodac_recipe.evaluation import evaluate_model
+    from endodac_recipe.exporting import load_model
+    from endodac_recipe.training import resolve_data_path
+
+    kind = config.eval_data or config.data
+    if kind not in ("synthetic", "scared", "hamlyn", "c3vd"):
+        print(f"no evaluation: --data {kind} has no ground truth (pass --eval-data scared|hamlyn|c3vd|synthetic).")
+        return None
+    if config.eval_data_path:
+        path = Path(config.eval_data_path)
+    elif kind == config.data:
+        path = resolve_data_path(config)
+    else:
+        print(f"no evaluation: --eval-data {kind} needs --eval-data-path.")
+        return None
+    report = evaluate_model(load_model(files.root), kind, path, files.root, label=files.root.name,
+                            meta={"run": str(files.root)})
+    print(report.markdown)
+    written["metrics"] = report.json_path
+    written["metrics_md"] = report.markdown_path
+    return {**json.loads(report.json_path.read_text()), "markdown": report.markdown}
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_arguments(args)
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
+    command = "python -m endodac_recipe.train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    run(config, command=command)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

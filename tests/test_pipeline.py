@@ -1,0 +1,202 @@
+"""End to end on a tiny synthetic run: train → evaluate → export → load → infer; named adapters; errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from endodac_recipe.evaluation import predict_scaled_disparity
+from endodac_recipe.exporting import ExportError, export_run, load_model
+from endodac_recipe.inference import InputError, run_inference
+from endodac_recipe.outputs import load_depth_png16, read_ply
+from endodac_recipe.training import train
+from recipe_fixtures import tiny_config, tiny_synthetic
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return tiny_synthetic(tmp_path_factory.mktemp("synthetic") / "data")
+
+
+@pytest.fixture(scope="module")
+def runs(data: Path, tmp_path_factory) -> dict[str, Path]:
+    """Two short runs over the same frozen base: two 'endoscopes'."""
+    root = tmp_path_factory.mktemp("runs")
+    out = {}
+    for name, lr in (("a", 2e-4), ("b", 5e-3)):
+        # Same seed, so the same random base DepthNet; another learning rate gives another adapter.
+        train(tiny_config(data, root / name, max_steps=3, warmup_steps=2, lr=lr), quiet=True)
+        out[name] = root / name
+    return out
+
+
+def _video(path: Path, frames: int = 4, size: tuple[int, int] = (128, 160)) -> Path:
+    import av
+
+    rng = np.random.default_rng(0)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("mpeg4", rate=10)
+        stream.width, stream.height = size[1], size[0]
+        stream.pix_fmt = "yuv420p"
+        for _ in range(frames):
+            frame = av.VideoFrame.from_ndarray(rng.integers(0, 255, (*size, 3), dtype=np.uint8), format="rgb24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+    return path
+
+
+def _cli(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", f"endodac_recipe.{module}", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=600)
+
+
+def test_evaluate_export_load_infer(runs: dict[str, Path], data: Path, tmp_path: Path) -> None:
+    run = runs["a"]
+    result = _cli("evaluate", "--run", str(run), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((run / "metrics.json").read_text())
+    depth = metrics["depth"][0]
+    assert set(depth["metrics"]) == {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
+    assert depth["protocol"]["max_depth"] == 150.0 and depth["protocol"]["median_scaling"] is True
+    assert depth["n_frames"] > 0 and all(np.isfinite(list(depth["metrics"].values())))
+    assert [p["name"] for p in metrics["pose"]] == ["Seq.1", "Seq.2"]
+    params = metrics["intrinsics"]["parameters"]
+    assert [params[k]["reference"] for k in ("fx", "fy", "cx", "cy")] == pytest.approx([0.82, 1.02, 0.5, 0.5])
+    table = (run / "metrics.md").read_text()
+    assert "| Abs Rel" in table and "150 mm" in table
+
+    export = tmp_path / "export"
+    result = _cli("export", "--run", str(run), "--output", str(export), "--merge", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "adapter_model.safetensors" in result.stdout and "MB" in result.stdout  # sizes printed
+    adapter = load_file(export / "adapters" / "default" / "adapter_model.safetensors")
+    allowed = (".dvlora_A", ".dvlora_B", ".dvlora_u", ".dvlora_v", ".dvlora_neck.", ".conv_depth_")
+    assert adapter and all(any(m in k for m in allowed) for k in adapter), [k for k in adapter if not any(m in k for m in allowed)]
+    assert any(".conv_depth_1." in k for k in adapter) and not any(".default" in k for k in adapter)
+    assert (export / "README.md").read_text().count("## ") >= 4
+
+    images = torch.stack([torch.from_numpy(np.asarray(_frame(i), dtype=np.float32) / 255).permute(2, 0, 1) for i in range(3)])
+    trained = load_model(run)  # straight from the run
+    exported = load_model(export)
+    merged = load_model(export, merged=True)
+    with torch.no_grad():
+        reference = predict_scaled_disparity(trained, images)
+        assert (predict_scaled_disparity(exported, images) - reference).abs().max() <= 1e-5 * reference.abs().max()
+        assert (predict_scaled_disparity(merged, images) - reference).abs().max() <= 1e-4 * reference.abs().max()
+
+    video = _video(tmp_path / "clip.mp4")
+    out = tmp_path / "infer"
+    result = _cli("infer", "--model", str(export), "--input", str(video), "--output", str(out), "--ply", "--video",
+                  "--format", "png", "npy", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "frames/s" in result.stdout
+    depths = sorted(out.glob("*_depth.npy"))
+    assert len(depths) == 4 and len(sorted(out.glob("*_preview.png"))) == 4
+    png = load_depth_png16(out / "000000_depth.png")
+    npy = np.load(depths[0])
+    assert png.shape == npy.shape == (128, 160) and np.allclose(png, npy, atol=0.01)
+    cloud = read_ply(out / "000000.ply")
+    assert cloud.points.shape == (128 * 160, 3) and cloud.colors.shape == (128 * 160, 3)
+    assert np.allclose(cloud.points[:, 2], npy.reshape(-1), rtol=1e-4)
+    assert (out / "side_by_side.mp4").stat().st_size > 0
+
+    # the same frames through the Python API from the run give the same depth as from the export
+    again = run_inference(trained, video, tmp_path / "again", formats=("npy",), preview=False, quiet=True)
+    assert again.frames == 4
+    assert np.allclose(np.load(tmp_path / "again" / "000000_depth.npy"), npy, rtol=1e-5)
+
+
+def _frame(i: int) -> np.ndarray:
+    rng = np.random.default_rng(i)
+    return rng.integers(0, 255, (64, 96, 3), dtype=np.uint8)
+
+
+def test_merged_file_loads_without_peft_beyond_architecture(runs: dict[str, Path], tmp_path: Path) -> None:
+    import dvlora
+    from endodac_recipe.exporting import depth_net_from_description
+
+    export = export_run(runs["a"], tmp_path / "export", merge=True)
+    info = json.loads((export / "endodac_export.json").read_text())
+    net = depth_net_from_description(info["depth_net"])
+    dvlora.attach_conv_necks(net, dvlora.DVLoraConfig(**info["merged"]["default"]["conv_neck"]))
+    state = load_file(export / info["merged"]["default"]["path"])
+    net.load_state_dict(state, strict=True)
+    assert not any("dvlora_" in k or "base_layer" in k or "modules_to_save" in k for k in state)
+    assert not any(isinstance(m, dvlora.DVLoraTunerLayer) for m in net.modules())
+
+
+def test_two_adapters_share_one_depthnet_and_infer_picks_one(runs: dict[str, Path], tmp_path: Path) -> None:
+    export = tmp_path / "export"
+    export_run(runs["a"], export, adapter_name="endoscope_a")
+    export_run(runs["b"], export, adapter_name="endoscope_b")
+    info = json.loads((export / "endodac_export.json").read_text())
+    assert set(info["adapters"]) == {"endoscope_a", "endoscope_b"}
+    image = tmp_path / "frame.png"
+    from PIL import Image
+
+    Image.fromarray(_frame(0)).save(image)
+    outs = {}
+    for name in ("endoscope_a", "endoscope_b"):
+        result = _cli("infer", "--model", str(export), "--input", str(image), "--output", str(tmp_path / name),
+                      "--adapter", name, "--format", "npy", cwd=tmp_path)
+        assert result.returncode == 0, result.stderr[-3000:]
+        outs[name] = np.load(tmp_path / name / "frame_depth.npy")
+    assert not np.allclose(outs["endoscope_a"], outs["endoscope_b"])
+    model = load_model(export, adapter="endoscope_b")
+    single = load_model(runs["b"])
+    x = torch.from_numpy(np.asarray(_frame(0), dtype=np.float32) / 255).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        assert torch.allclose(predict_scaled_disparity(model, x), predict_scaled_disparity(single, x), rtol=1e-5)
+    with pytest.raises(ExportError, match="already has an adapter named"):
+        export_run(runs["a"], export, adapter_name="endoscope_a")
+
+
+def test_export_of_another_architecture_is_refused(runs: dict[str, Path], data: Path, tmp_path: Path) -> None:
+    export = export_run(runs["a"], tmp_path / "export")
+    other = tiny_config(data, tmp_path / "other", max_steps=1, vit_height=42, vit_width=70)
+    train(other, quiet=True)
+    with pytest.raises(ExportError, match="another DepthNet"):
+        export_run(tmp_path / "other", export, adapter_name="other")
+    # an adapter folder copied into an export of another architecture fails on load, naming the layer
+    info = json.loads((export / "endodac_export.json").read_text())
+    info["depth_net"]["encoder"]["embed_dim"] = 192
+    info["depth_net"]["encoder_name"] = None
+    (export / "endodac_export.json").write_text(json.dumps(info))
+    with pytest.raises(ExportError, match="does not fit the DepthNet"):
+        load_model(export)
+
+
+def test_missing_files_and_undecodable_video(runs: dict[str, Path], tmp_path: Path) -> None:
+    export = export_run(runs["a"], tmp_path / "export")
+    broken = tmp_path / "broken"
+    shutil.copytree(export, broken)
+    (broken / "adapters" / "default" / "adapter_model.safetensors").unlink()
+    with pytest.raises(ExportError, match="adapter_model.safetensors"):
+        load_model(broken)
+    run_copy = tmp_path / "run_copy"
+    shutil.copytree(runs["a"], run_copy)
+    (run_copy / "checkpoints" / "last.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="last.pt"):
+        load_model(run_copy)
+    with pytest.raises(ExportError, match="neither an EndoDAC export"):
+        load_model(tmp_path)
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"\x00\x01not a video" * 100)
+    with pytest.raises(InputError, match="cannot decode video"):
+        run_inference(load_model(export), bad, tmp_path / "out", quiet=True)
+    result = _cli("infer", "--model", str(export), "--input", str(bad), "--output", str(tmp_path / "o"), cwd=tmp_path)
+    assert result.returncode == 2 and "cannot decode video" in result.stderr
+
+
+def test_every_command_has_help(tmp_path: Path) -> None:
+    for module in ("train", "evaluate", "export", "infer", "prepare"):
+        result = _cli(module, "--help", cwd=tmp_path)
+        assert result.returncode == 0 and "usage" in result.stdout.lower(), (module, result.stderr[-1000:])

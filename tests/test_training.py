@@ -1,0 +1,210 @@
+"""The EndoDAC training loop: what each phase trains, resumption, phases across runs, learning, errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from endodac_recipe.checkpointing import load_checkpoint
+from endodac_recipe.config import TrainConfig
+from endodac_recipe.system import build_system
+from endodac_recipe.training import RunFiles, TrainingDivergedError, load_trained_system, train
+from recipe_fixtures import tiny_config, tiny_synthetic
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    return tiny_synthetic(tmp_path_factory.mktemp("synthetic") / "data")
+
+
+def _initial_state(config: TrainConfig) -> dict[str, torch.Tensor]:
+    system = build_system(TrainConfig.from_dict({**config.to_dict(), "resume": False}))
+    return {k: v.detach().clone() for k, v in system.state_dict().items()}
+
+
+def _group(name: str) -> str:
+    for marker, group in (
+        (".dvlora_A.", "A"), (".dvlora_B.", "B"), (".dvlora_u.", "u"), (".dvlora_v.", "v"),
+        (".dvlora_neck.", "neck"), (".modules_to_save.", "decoders"), ("original_module", "frozen"),
+    ):
+        if marker in name:
+            return group
+    for prefix in ("pose.", "position.", "transform."):
+        if name.startswith(prefix):
+            return prefix[:-1]
+    return "frozen"
+
+
+def _changed_groups(before: dict[str, torch.Tensor], system) -> dict[str, set[bool]]:
+    groups: dict[str, set[bool]] = {}
+    for name, value in system.state_dict().items():
+        if not value.is_floating_point() or "num_batches_tracked" in name:
+            continue
+        if "running_" in name:  # BatchNorm statistics move in train mode
+            continue
+        groups.setdefault(_group(name), set()).add(not torch.equal(value, before[name]))
+    return groups
+
+
+@pytest.mark.parametrize("phase, warmup", [("lora", 5), ("vector", 0)])
+def test_one_step_changes_exactly_what_the_phase_trains(data: Path, tmp_path: Path, phase: str, warmup: int) -> None:
+    config = tiny_config(data, tmp_path / "run", max_steps=1, warmup_steps=warmup)
+    before = _initial_state(config)
+    result = train(config, quiet=True)
+    assert result.phase == phase and result.steps == 1
+    system, _, _ = load_trained_system(tmp_path / "run")
+    changed = _changed_groups(before, system)
+    trains = {"lora": {"A", "B"}, "vector": {"u", "v"}}[phase] | {"neck", "decoders", "pose", "position", "transform"}
+    frozen = {"A", "B", "u", "v"} - trains | {"frozen"}
+    for group in trains:
+        # B starts at 0, so A gets no gradient at the first step: A is checked in the resume test instead.
+        if group == "A":
+            continue
+        assert changed[group] == {True} or (group == "neck" and True in changed[group]), f"{phase}: {group} did not train"
+    for group in frozen:
+        assert changed[group] == {False}, f"{phase}: {group} changed but is frozen"
+
+
+def _trained(run: Path) -> dict[str, torch.Tensor]:
+    return load_checkpoint(RunFiles(run).checkpoint)["trained"]
+
+
+def test_interrupt_and_resume_equals_uninterrupted(data: Path, tmp_path: Path) -> None:
+    steps = dict(max_steps=5, warmup_steps=3, checkpoint_every=2)
+    full = train(tiny_config(data, tmp_path / "full", **steps), quiet=True)
+    partial = train(tiny_config(data, tmp_path / "cut", **steps), stop_after=2, quiet=True)
+    assert partial.steps == 2
+    resumed = train(tiny_config(data, tmp_path / "cut", resume=True, **steps), quiet=True)
+    assert resumed.steps == full.steps == 5 and resumed.phase == full.phase == "vector"
+    a, b = _trained(tmp_path / "full"), _trained(tmp_path / "cut")
+    assert a.keys() == b.keys()
+    different = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not different, f"{len(different)} tensors differ after resuming, e.g. {different[:3]}"
+    assert any(".dvlora_A." in k and not torch.equal(a[k], _initial_state(tiny_config(data, tmp_path / "x"))[k]) for k in a)
+    state = load_checkpoint(RunFiles(tmp_path / "cut").checkpoint)
+    assert state["step"] == 5 and state["phases"]["num_steps"] == 5
+
+
+def test_refuses_to_overwrite_a_run_and_resume_needs_a_checkpoint(data: Path, tmp_path: Path) -> None:
+    train(tiny_config(data, tmp_path / "run", max_steps=1), quiet=True)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(tiny_config(data, tmp_path / "run", max_steps=1), quiet=True)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        train(tiny_config(data, tmp_path / "empty", max_steps=1, resume=True), quiet=True)
+
+
+def _cli(*args: str, cwd: Path, timeout: int = 900) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "endodac_recipe.train", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def _common_flags(data: Path) -> list[str]:
+    return ["--data", "synthetic", "--data-path", str(data), "--height", "64", "--width", "96", "--batch-size", "2",
+            "--num-workers", "0", "--evaluate", "off", "--seed", "7"]
+
+
+def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path) -> None:
+    for name, steps in (("short", "3"), ("long", "8")):
+        result = _cli(*_common_flags(data), "--max-steps", steps, "--warmup-steps", "3",
+                      "--output-dir", str(tmp_path / name), cwd=tmp_path)
+        assert result.returncode == 0, result.stderr[-3000:]
+        assert "where everything went" in result.stdout
+    short = load_file(tmp_path / "short" / "export" / "adapters" / "default" / "adapter_model.safetensors")
+    long = load_file(tmp_path / "long" / "export" / "adapters" / "default" / "adapter_model.safetensors")
+    assert short.keys() == long.keys()
+    factors = [k for k in short if k.endswith(("dvlora_A", "dvlora_B"))]
+    vectors = [k for k in short if k.endswith(("dvlora_u", "dvlora_v"))]
+    assert factors and vectors
+    assert all(torch.equal(short[k], long[k]) for k in factors), "A and B must stop changing after the warm-up"
+    assert all(not torch.equal(short[k], long[k]) for k in vectors), "u and v must train after the warm-up"
+    saved = TrainConfig.from_yaml(tmp_path / "long" / "config.yaml")
+    assert saved.max_steps == 8 and saved.warmup_steps == 3 and saved.seed == 7
+
+
+def test_learns_on_synthetic_sequence(data: Path, tmp_path: Path) -> None:
+    config = tiny_config(data, tmp_path / "run", max_steps=100, warmup_steps=60, lr=3e-3, lighting=False, batch_size=4)
+    before = build_system(config)
+    k0 = before.pose(torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)).K[0]
+    result = train(config, quiet=True)
+    # photometric loss (mean of the last 5 steps against the first 5) falls by more than 15 %
+    assert result.photometric_end < 0.85 * result.photometric_start, (result.photometric_start, result.photometric_end)
+    # learned fx, fy move from the initial guess ((ln 2 + 0.5) W) toward the true (0.82 W, 1.02 H)
+    from endodac_recipe.data import build_pose_eval_dataset
+
+    pairs = build_pose_eval_dataset("synthetic", data, height=64, width=96)
+    sample = pairs[0]
+    with torch.no_grad():
+        k1 = result.system.eval().pose(sample.source[None], sample.target[None]).K[0]
+    true = torch.tensor([0.82 * 96, 1.02 * 64])
+    err0 = (torch.stack([k0[0, 0], k0[1, 1]]) - true).abs()
+    err1 = (torch.stack([k1[0, 0], k1[1, 1]]) - true).abs()
+    assert (err1 < err0).all() and err1.sum() < 0.8 * err0.sum(), (err0, err1)
+
+
+def test_nan_loss_stops_with_step_and_checkpoint(data: Path, tmp_path: Path) -> None:
+    config = tiny_config(data, tmp_path / "run", max_steps=3, lr=1e30, flow_lr=1e30, checkpoint_every=1)
+    with pytest.raises(TrainingDivergedError, match=r"at step \d+.*(last good checkpoint|no checkpoint)"):
+        train(config, quiet=True)
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--height", "70"], "multiple of 32"),
+        (["--vit-height", "50"], "multiple of the ViT patch size 14"),
+        (["--frame-ids", "1", "0"], "must start with 0"),
+    ],
+)
+def test_bad_options_fail_before_training(data: Path, tmp_path: Path, flags: list[str], message: str) -> None:
+    result = _cli(*_common_flags(data), *flags, "--output-dir", str(tmp_path / "run"), cwd=tmp_path, timeout=300)
+    assert result.returncode != 0 and message in result.stderr, result.stderr[-2000:]
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_data_path_without_usable_frames(tmp_path: Path) -> None:
+    empty = tmp_path / "frames"
+    empty.mkdir()
+    config = tiny_config(empty, tmp_path / "run", data="folder")
+    with pytest.raises(Exception, match=str(empty).replace("/", ".")):
+        train(config, quiet=True)
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_adapter_config_that_matches_nothing(data: Path, tmp_path: Path) -> None:
+    from endodac_recipe.system import adapt_depth_net, build_base_depth_net
+
+    config = tiny_config(data, tmp_path / "run", rank=0)
+    with pytest.raises(ValueError, match="r must be a positive integer"):
+        adapt_depth_net(build_base_depth_net(config), config)
+    import dvlora
+    from endodac_recipe.models import apply_dvlora
+
+    with pytest.raises(ValueError, match="matched no module"):
+        apply_dvlora(build_base_depth_net(config), dvlora.DVLoraConfig(target_modules=["nope"]))
+
+
+@pytest.mark.slow
+def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path: Path) -> None:
+    flags = [*_common_flags(data), "--max-steps", "3", "--warmup-steps", "2", "--batch-size", "4", "--export", "off"]
+    single = _cli(*flags, "--output-dir", str(tmp_path / "one"), cwd=tmp_path)
+    assert single.returncode == 0, single.stderr[-3000:]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    double = subprocess.run(
+        [sys.executable, "-m", "accelerate.commands.launch", "--num_processes", "2", "--cpu", "--num_machines", "1",
+         "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "endodac_recipe.train", *flags,
+         "--output-dir", str(tmp_path / "two")],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200,
+    )
+    assert double.returncode == 0, double.stderr[-4000:]
+    a, b = _trained(tmp_path / "one"), _trained(tmp_path / "two")
+    assert a.keys() == b.keys()
+    worst = max(((a[k].float() - b[k].float()).abs().max().item() / (a[k].float().abs().max().item() + 1e-8), k)
+                for k in a if a[k].is_floating_point() and "running_" not in k)
+    assert worst[0] < 0.05, f"largest relative difference {worst[0]:.3g} at {worst[1]}"
