@@ -190,7 +190,6 @@ def test_adapter_config_that_matches_nothing(data: Path, tmp_path: Path) -> None
         apply_dvlora(build_base_depth_net(config), dvlora.DVLoraConfig(target_modules=["nope"]))
 
 
-@pytest.mark.slow
 def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path: Path) -> None:
     flags = [*_common_flags(data), "--max-steps", "3", "--warmup-steps", "2", "--batch-size", "4", "--export", "off"]
     single = _cli(*flags, "--output-dir", str(tmp_path / "one"), cwd=tmp_path)
@@ -205,6 +204,14 @@ def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path
     assert double.returncode == 0, double.stderr[-4000:]
     a, b = _trained(tmp_path / "one"), _trained(tmp_path / "two")
     assert a.keys() == b.keys()
-    worst = max(((a[k].float() - b[k].float()).abs().max().item() / (a[k].float().abs().max().item() + 1e-8), k)
-                for k in a if a[k].is_floating_point() and "running_" not in k)
-    assert worst[0] < 0.05, f"largest relative difference {worst[0]:.3g} at {worst[1]}"
+    # Per network, the relative difference of all trained tensors together. BatchNorm statistics are per
+    # process (SyncBatchNorm needs a GPU), so the ResNets differ slightly; the DepthNet has no BatchNorm.
+    sums: dict[str, list[float]] = {}
+    for key, value in a.items():
+        if value.is_floating_point():
+            group = sums.setdefault(key.split(".")[0], [0.0, 0.0])
+            group[0] += (value.double() - b[key].double()).square().sum().item()
+            group[1] += value.double().square().sum().item()
+    relative = {name: (d / n) ** 0.5 for name, (d, n) in sums.items()}
+    assert set(relative) == {"depth", "pose", "position", "transform"}
+    assert relative["depth"] < 1e-5 and max(relative.values()) < 1e-3, relative
