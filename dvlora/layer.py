@@ -21,6 +21,50 @@ LINEAR_ADAPTER_NAMES: tuple[str, ...] = ("dvlora_A", "dvlora_B", "dvlora_u", "dv
 PHASE_TRAINABLE: dict[str, tuple[str, ...]] = {"lora": ("dvlora_A", "dvlora_B"), "vector": ("dvlora_u", "dvlora_v")}
 
 
+class _FusedLowRankLinear(torch.autograd.Function):
+    """``y = x Wᵀ + b + (x A'ᵀ) B'ᵀ`` with the low-rank term accumulated in place, forward and backward.
+
+    Hand-written because autograd's composition of three linears and an add allocates and adds two
+    extra (tokens × features) tensors per layer (the sum in forward, the two input-gradient
+    contributions in backward); on CPU those memory-bound adds are most of an adapter's overhead.
+    ``addmm_`` accumulates into the tensor the base matmul produced instead. The frozen W and b get
+    no gradient; A' and B' (the folded factors) do, and autograd carries them to A, B, u and v.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, A, B):  # type: ignore[override]
+        shape = x.shape
+        x2 = x.reshape(-1, shape[-1])
+        hidden = x2 @ A.t()
+        y = torch.addmm(bias, x2, weight.t()) if bias is not None else x2 @ weight.t()
+        y.addmm_(hidden, B.t())
+        ctx.save_for_backward(x2, weight, A, B, hidden)
+        ctx.shape = shape
+        return y.view(*shape[:-1], weight.shape[0])
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_y):  # type: ignore[override]
+        x2, weight, A, B, hidden = ctx.saved_tensors
+        g = grad_y.reshape(-1, grad_y.shape[-1])
+        grad_hidden = g @ B
+        grad_x = grad_A = grad_B = None
+        if ctx.needs_input_grad[0]:
+            grad_x = (g @ weight).addmm_(grad_hidden, A).view(ctx.shape)
+        if ctx.needs_input_grad[3]:
+            grad_A = grad_hidden.t() @ x2
+        if ctx.needs_input_grad[4]:
+            grad_B = g.t() @ hidden
+        return grad_x, None, None, grad_A, grad_B
+
+
+def _autocast_enabled(device_type: str) -> bool:
+    try:
+        return torch.is_autocast_enabled(device_type)
+    except TypeError:  # torch < 2.4 takes no device type
+        return torch.is_autocast_enabled() or torch.is_autocast_cpu_enabled()
+
+
 class DVLoraTunerLayer(BaseTunerLayer):
     """Common base of every DV-LoRA tuner layer (the adapted linear layers and the ConvNeck holders).
 
@@ -193,15 +237,29 @@ class Linear(nn.Module, DVLoraLayer):
             return self.base_layer(x, *args, **kwargs)
         if self.merged:
             return self.base_layer(x, *args, **kwargs)
+        present = [name for name in self.active_adapters if name in self.dvlora_A]
+        if len(present) == 1 and self._can_fuse(x, present[0]):
+            A_eff, B_eff = self.folded_factors(present[0])
+            base = self.base_layer
+            return _FusedLowRankLinear.apply(x, base.weight, base.bias, A_eff, B_eff)
         result = self.base_layer(x, *args, **kwargs)
-        for name in self.active_adapters:
-            if name not in self.dvlora_A:
-                continue
+        for name in present:
             A_eff, B_eff = self.folded_factors(name)
             x_in = self._cast_input_dtype(x, A_eff.dtype)
             hidden = F.linear(self.dvlora_dropout[name](x_in), A_eff)
             result = result + F.linear(hidden, B_eff)
         return result.to(previous_dtype)
+
+    def _can_fuse(self, x: torch.Tensor, name: str) -> bool:
+        """The fused path covers the common case: one adapter, no dropout, one dtype, no autocast."""
+        base = self.base_layer
+        return (
+            type(base) is nn.Linear
+            and isinstance(self.dvlora_dropout[name], nn.Identity)
+            and x.dtype == base.weight.dtype == self.dvlora_A[name].dtype
+            and not _autocast_enabled(x.device.type)
+            and x.shape[-1] == self.in_features
+        )
 
     def supports_lora_conversion(self, adapter_name: str = "default") -> bool:
         return True

@@ -41,13 +41,19 @@ def _rand_adapter(layer: dvlora.Linear, name: str = "default", seed: int = 0) ->
 
 
 # --------------------------------------------------------------------------------------------- formula
-def test_formula_and_gradients_match_independent_computation() -> None:
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "autograd"])
+def test_formula_and_gradients_match_independent_computation(fused: bool, monkeypatch) -> None:
     torch.manual_seed(0)
     model = get_peft_model(TwoLinear(), DVLoraConfig(r=3, lora_alpha=5, target_modules=["lin0"], **NO_NECK))
     layer = model.base_model.model.lin0
     assert isinstance(layer, dvlora.Linear)
+    calls = []
+    original = dvlora.layer._FusedLowRankLinear.apply
+    monkeypatch.setattr(dvlora.layer._FusedLowRankLinear, "apply", lambda *a: calls.append(1) or original(*a))
+    if not fused:  # the general path (several adapters, dropout, mixed dtypes, autocast)
+        monkeypatch.setattr(type(layer), "_can_fuse", lambda self, x, name: False)
     _rand_adapter(layer)
-    x = torch.randn(7, 10)
+    x = torch.randn(7, 10, requires_grad=True)
     y = layer(x)
     y.square().sum().backward()
 
@@ -55,16 +61,18 @@ def test_formula_and_gradients_match_independent_computation() -> None:
     W = layer.base_layer.weight.detach().double()
     b = layer.base_layer.bias.detach().double()
     A, B, u, v = (getattr(layer, n)["default"].detach().double().requires_grad_() for n in dvlora.layer.LINEAR_ADAPTER_NAMES)
-    xd = x.double()
+    xd = x.detach().double().requires_grad_()
     ref = xd @ W.T + b + (5 / 3) * (xd @ (torch.diag(v) @ B @ torch.diag(u) @ A).T)
     ref.square().sum().backward()
     assert (y.double() - ref).abs().max().item() <= 1e-6 * max(1.0, ref.abs().max().item())
+    assert (x.grad.double() - xd.grad).abs().max() <= 1e-5 * xd.grad.abs().max()
     for name, ref_param in zip(dvlora.layer.LINEAR_ADAPTER_NAMES, (A, B, u, v)):
         grad = getattr(layer, name)["default"].grad.double()
         err = (grad - ref_param.grad).abs().max().item() / ref_param.grad.abs().max().item()
         assert err <= 1e-5, f"gradient of {name} differs by {err:.2e} (relative)"
     delta = layer.get_delta_weight("default").double()
     assert torch.allclose(delta, (5 / 3) * torch.diag(v) @ B @ torch.diag(u) @ A, atol=1e-5)
+    assert bool(calls) == fused
 
 
 def test_initialisation_as_reference() -> None:
