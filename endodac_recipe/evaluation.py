@@ -55,7 +55,7 @@ class EvaluationReport:
 @torch.no_grad()
 def predict_scaled_disparity(model: LoadedModel, images: torch.Tensor) -> torch.Tensor:
     """(B, 3, H, W) [0, 1] frames at the model's input size → (B, H, W) scaled disparity (1 / model depth)."""
-    disp = model.depth(images, mode="multiscale").disparities[0]
+    disp = model.depth(images, mode="multiscale", scales=(0,)).disparities[0]  # inference needs scale 0 only
     scaled, _ = disp_to_depth(disp, model.min_depth, model.max_depth)
     return scaled[:, 0]
 
