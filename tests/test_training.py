@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from safetensors.torch import load_file
 
 from endodac_recipe.checkpointing import load_checkpoint
@@ -111,11 +112,18 @@ def _common_flags(data: Path) -> list[str]:
 
 
 def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path) -> None:
-    for name, steps in (("short", "3"), ("long", "8")):
-        result = _cli(*_common_flags(data), "--max-steps", steps, "--warmup-steps", "3",
-                      "--output-dir", str(tmp_path / name), cwd=tmp_path)
-        assert result.returncode == 0, result.stderr[-3000:]
+    # the long run takes flags; the short one the long run's saved config.yaml, edited, with a flag on top
+    long = _cli(*_common_flags(data), "--max-steps", "8", "--warmup-steps", "3", "--output-dir", str(tmp_path / "long"),
+                cwd=tmp_path)
+    assert long.returncode == 0, long.stderr[-3000:]
+    options = yaml.safe_load((tmp_path / "long" / "config.yaml").read_text())
+    options.update(max_steps=3, batch_size=99, output_dir=str(tmp_path / "short"))
+    (tmp_path / "run.yaml").write_text(yaml.safe_dump(options))
+    short = _cli("--config", str(tmp_path / "run.yaml"), "--batch-size", "2", cwd=tmp_path)
+    assert short.returncode == 0, short.stderr[-3000:]
+    for name, result in (("short", short), ("long", long)):
         assert "where everything went" in result.stdout
+        assert list((tmp_path / name / "tensorboard").glob("events.out.tfevents.*"))
     short = load_file(tmp_path / "short" / "export" / "adapters" / "default" / "adapter_model.safetensors")
     long = load_file(tmp_path / "long" / "export" / "adapters" / "default" / "adapter_model.safetensors")
     assert short.keys() == long.keys()
@@ -126,6 +134,8 @@ def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path
     assert all(not torch.equal(short[k], long[k]) for k in vectors), "u and v must train after the warm-up"
     saved = TrainConfig.from_yaml(tmp_path / "long" / "config.yaml")
     assert saved.max_steps == 8 and saved.warmup_steps == 3 and saved.seed == 7
+    short_config = TrainConfig.from_yaml(tmp_path / "short" / "config.yaml")
+    assert short_config.max_steps == 3 and short_config.batch_size == 2 and short_config.height == 64
 
 
 def test_learns_on_synthetic_sequence(data: Path, tmp_path: Path) -> None:
