@@ -222,7 +222,10 @@ class ConvNeckLayer(nn.Module, DVLoraTunerLayer):
     ) -> None:
         """Create the ConvNeck of ``adapter_name`` on the device and dtype of ``reference``."""
         neck = ConvNeck(self.in_features, bottleneck, kernel_size)
-        self.dvlora_neck[adapter_name] = neck.to(device=reference.device, dtype=reference.dtype)
+        if not any(p.is_meta for p in neck.parameters()):
+            # Under PEFT's low_cpu_mem_usage the neck is created on the meta device and filled by the load.
+            neck = neck.to(device=reference.device, dtype=reference.dtype)
+        self.dvlora_neck[adapter_name] = neck
         self.set_adapter(active_adapters, inference_mode=inference_mode)
 
     def merge(self, safe_merge: bool = False, adapter_names: Optional[list[str]] = None) -> None:

@@ -176,10 +176,10 @@ def test_save_load_other_name_inference_mode_and_state_dict(tmp_path) -> None:
     model.save_pretrained(tmp_path)
     saved = load_file(tmp_path / "adapter_model.safetensors")
     assert set(saved) == set(state)
-    for name in ("default", "endoscope_b"):
-        loaded = PeftModel.from_pretrained(tiny_timm_vit(), tmp_path, adapter_name=name)
+    for name, low_mem in (("default", False), ("endoscope_b", False), ("default", True)):
+        loaded = PeftModel.from_pretrained(tiny_timm_vit(), tmp_path, adapter_name=name, low_cpu_mem_usage=low_mem)
         with torch.no_grad():
-            assert torch.equal(loaded(x), expected), f"loaded as {name!r}"
+            assert torch.equal(loaded(x), expected), f"loaded as {name!r} (low_cpu_mem_usage={low_mem})"
         assert not any(p.requires_grad for p in loaded.parameters())
 
 
