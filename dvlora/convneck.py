@@ -76,7 +76,7 @@ class ConvNeck(nn.Module):
 
 
 def bottleneck_width(dim: int, ratio: float) -> int:
-    """Bottleneck channels for embedding width ``dim``: ``max(1, int(dim * ratio))`` (768 · 1/8 = 96)."""
+    """Bottleneck channels for embedding width ``dim``: ``max(1, round(dim * ratio))`` (768 · 1/8 = 96)."""
     return max(1, int(round(dim * ratio)))
 
 

@@ -251,10 +251,12 @@ class Linear(nn.Module, DVLoraLayer):
         return result.to(previous_dtype)
 
     def _can_fuse(self, x: torch.Tensor, name: str) -> bool:
-        """The fused path covers the common case: one adapter, no dropout, one dtype, no autocast."""
+        """The fused path covers the common case: one adapter, frozen base, no dropout, one dtype, no autocast."""
         base = self.base_layer
         return (
             type(base) is nn.Linear
+            and not base.weight.requires_grad  # the fused backward gives the frozen W and b no gradient
+            and (base.bias is None or not base.bias.requires_grad)  # bias="all" / "dvlora_only" train it
             and isinstance(self.dvlora_dropout[name], nn.Identity)
             and x.dtype == base.weight.dtype == self.dvlora_A[name].dtype
             and not _autocast_enabled(x.device.type)

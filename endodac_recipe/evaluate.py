@@ -47,7 +47,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             config = TrainConfig.from_yaml(config_file)
             kind = kind or (config.eval_data or config.data)
             if path is None:
-                path = config.eval_data_path or (str(resolve_data_path(config)) if kind == config.data else None)
+                if config.eval_data_path and kind == (config.eval_data or config.data):
+                    path = config.eval_data_path
+                elif kind == config.data:
+                    path = str(resolve_data_path(config))
             if path is None:
                 raise ValueError(f"--data {kind}: pass --data-path.")
         report = evaluate_model(model, kind, Path(path), Path(args.output or run), split=args.split,

@@ -21,9 +21,9 @@ import hashlib
 import json
 import shutil
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Callable, Optional
 
 import dvlora
 import peft
@@ -68,14 +68,20 @@ class LoadedModel:
     adapter: str
     adapters: list[str]
     source: Path
+    _switch: Optional[Callable[[str], "LoadedModel"]] = field(default=None, repr=False)
 
     def set_adapter(self, name: str) -> None:
+        """Make ``name`` active: its DV-LoRA adapter, its Pose-Intrinsics net, intrinsics and input size."""
         if name not in self.adapters:
             raise ExportError(f"no adapter {name!r} in {self.source}; available: {', '.join(self.adapters)}.")
-        if isinstance(self.depth, peft.PeftModel):
-            self.depth.set_adapter(name)
-        elif name != self.adapter:
+        if name == self.adapter:
+            return
+        if not isinstance(self.depth, peft.PeftModel) or self._switch is None:
             raise ExportError(f"{self.source} holds a merged model for {self.adapter!r} only.")
+        self.depth.set_adapter(name)
+        other = self._switch(name)
+        self.pose, self.intrinsics, self.input_size = other.pose, other.intrinsics, other.input_size
+        self.min_depth, self.max_depth = other.min_depth, other.max_depth
         self.adapter = name
 
 
@@ -186,7 +192,17 @@ def export_run(
     base_net = _base_of(system.depth)
     description = depth_net_description(base_net)
 
-    base_info = _export_base(run, config, out, include_base)
+    digest = _base_identity(run, config)
+    if (out / EXPORT_JSON).is_file():
+        existing = _read_json(out)
+        if existing["depth_net"] != description or existing["base"].get("sha256") != digest:
+            raise ExportError(
+                f"{out} holds an export of another DepthNet (architecture or base weights differ); adapters can "
+                "only share a folder when they adapt the same frozen model. Choose another --output."
+            )
+        if adapter_name in existing["adapters"]:
+            raise ExportError(f"{out} already has an adapter named {adapter_name!r}; pass another --adapter-name.")
+    base_info = _export_base(run, config, out, include_base, digest)
     info: dict[str, Any] = {
         "format": EXPORT_FORMAT,
         "depth_net": description,
@@ -199,13 +215,6 @@ def export_run(
     }
     if (out / EXPORT_JSON).is_file():
         existing = _read_json(out)
-        if existing["depth_net"] != description or existing["base"].get("sha256") != base_info.get("sha256"):
-            raise ExportError(
-                f"{out} holds an export of another DepthNet (architecture or base weights differ); adapters can "
-                "only share a folder when they adapt the same frozen model. Choose another --output."
-            )
-        if adapter_name in existing["adapters"]:
-            raise ExportError(f"{out} already has an adapter named {adapter_name!r}; pass another --adapter-name.")
         info["adapters"], info["merged"] = existing["adapters"], existing["merged"]
 
     folder = out / "adapters" / adapter_name
@@ -222,6 +231,9 @@ def export_run(
         "path": f"adapters/{adapter_name}",
         "pose": f"adapters/{adapter_name}/pose_intrinsics.safetensors",
         "intrinsics": learned_intrinsics(metrics),
+        "input_size": [config.height, config.width],
+        "min_depth": config.min_depth,
+        "max_depth": config.max_depth,
         "run": str(run.root),
         "step": int(state["step"]),
         "data": config.data,
@@ -257,19 +269,36 @@ def _base_of(depth: nn.Module) -> DepthNet:
     return net
 
 
-def _export_base(run, config: TrainConfig, out: Path, include_base: bool) -> dict[str, Any]:
+def _weights_digest(path: Path) -> str:
+    """sha256 of a weights file, or of every file of a weights folder (names and contents)."""
+    if path.is_file():
+        return _sha256(path)
+    digest = hashlib.sha256()
+    for item in sorted(p for p in path.rglob("*") if p.is_file()):
+        digest.update(str(item.relative_to(path)).encode())
+        digest.update(_sha256(item).encode())
+    return digest.hexdigest()
+
+
+def _base_identity(run, config: TrainConfig) -> str:
+    """What identifies the frozen DepthNet of a run: the digest of its saved random base or of its weights."""
+    return _weights_digest(run.base_weights if run.base_weights.is_file() else Path(config.weights))
+
+
+def _export_base(run, config: TrainConfig, out: Path, include_base: bool, digest: str) -> dict[str, Any]:
+    """Write (or refer to) the frozen DepthNet; an existing export's base was checked to be the same one."""
     target = out / "base" / "depth_net.safetensors"
     if run.base_weights.is_file():
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(run.base_weights, target)
-        return {"file": "base/depth_net.safetensors", "sha256": _sha256(target), "weights": None}
+        return {"file": "base/depth_net.safetensors", "sha256": digest, "weights": None}
     weights = Path(config.weights)
-    digest = _sha256(weights) if weights.is_file() else None
     if include_base:
-        net = load_depth_anything(weights, version=config.version, vit_size=(config.vit_height, config.vit_width))
-        save_safetensors(target, net.state_dict())
-        return {"file": "base/depth_net.safetensors", "sha256": digest, "weights": str(weights)}
+        if not target.exists():
+            net = load_depth_anything(weights, version=config.version, vit_size=(config.vit_height, config.vit_width))
+            save_safetensors(target, net.state_dict())
+        return {"file": "base/depth_net.safetensors", "sha256": digest, "weights": str(weights), "version": config.version}
     return {"file": None, "sha256": digest, "weights": str(weights.resolve()), "version": config.version}
 
 
@@ -354,8 +383,8 @@ def _load_base(folder: Path, info: dict[str, Any]) -> DepthNet:
             f"the export refers to the Depth Anything weights {weights}, which do not exist here; put the file there "
             "or re-export with --include-base."
         )
-    if base.get("sha256") and weights.is_file() and _sha256(weights) != base["sha256"]:
-        raise ExportError(f"{weights} is not the file the adapters were trained on (sha256 differs).")
+    if base.get("sha256") and _weights_digest(weights) != base["sha256"]:
+        raise ExportError(f"{weights} is not the Depth Anything weights the adapters were trained on (sha256 differs).")
     desc = info["depth_net"]
     return load_depth_anything(
         weights, version=base.get("version", desc["version"]), vit_size=tuple(desc["vit_size"]) if desc["vit_size"] else None
@@ -381,7 +410,6 @@ def load_export(folder: Path | str, adapter: Optional[str] = None, merged: bool 
     adapter = adapter or names[0]
     if adapter not in info["adapters"]:
         raise ExportError(f"no adapter {adapter!r} in {folder}; available: {', '.join(names)}.")
-    entry = info["adapters"][adapter]
     if merged:
         depth = load_merged_depth_net(folder, info, adapter)
     else:
@@ -404,17 +432,24 @@ def load_export(folder: Path | str, adapter: Optional[str] = None, merged: bool 
                 depth.load_adapter(str(path), adapter_name=name)
         if isinstance(depth, peft.PeftModel):
             depth.set_adapter(adapter)
-    return LoadedModel(
-        depth=depth.eval(),
-        pose=_load_pose(folder / entry["pose"]),
-        input_size=tuple(info["input_size"]),
-        min_depth=float(info["min_depth"]),
-        max_depth=float(info["max_depth"]),
-        intrinsics=tuple(entry["intrinsics"]) if entry.get("intrinsics") else None,
-        adapter=adapter,
-        adapters=[adapter] if merged else names,
-        source=folder,
-    )
+    def heads(name: str, depth_model: nn.Module) -> LoadedModel:
+        item = info["adapters"][name]
+        return LoadedModel(
+            depth=depth_model,
+            pose=_load_pose(folder / item["pose"]),
+            input_size=tuple(item.get("input_size", info["input_size"])),
+            min_depth=float(item.get("min_depth", info["min_depth"])),
+            max_depth=float(item.get("max_depth", info["max_depth"])),
+            intrinsics=tuple(item["intrinsics"]) if item.get("intrinsics") else None,
+            adapter=name,
+            adapters=[name] if merged else names,
+            source=folder,
+        )
+
+    loaded = heads(adapter, depth.eval())
+    if not merged:
+        loaded._switch = lambda name: heads(name, loaded.depth)
+    return loaded
 
 
 def load_merged_depth_net(folder: Path, info: dict[str, Any], adapter: str) -> DepthNet:

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import shlex
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -51,7 +53,13 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
     if config.export:
         from endodac_recipe.exporting import export_run, print_sizes
 
-        written["export"] = export_run(files.root, files.export, merge=False, metrics=metrics, command=command)
+        # The run's own export is regenerated (after --resume too): built aside, then swapped in.
+        staging = Path(tempfile.mkdtemp(prefix=".export-", dir=files.root))
+        export_run(files.root, staging, merge=False, metrics=metrics, command=command)
+        if files.export.exists():
+            shutil.rmtree(files.export)
+        staging.rename(files.export)
+        written["export"] = files.export
         print(f"exported the adapter to {written['export']}:")
         print_sizes(written["export"])
     print("\nwhere everything went:")
@@ -94,7 +102,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     command = "python -m endodac_recipe.train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    run(config, command=command)
+    from endodac_recipe.training import TrainingDivergedError
+
+    try:
+        run(config, command=command)
+    except (TrainingDivergedError, FileExistsError, FileNotFoundError, ValueError) as error:
+        # Bad input and a diverged run end with the message, not a traceback (DataError is a ValueError).
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

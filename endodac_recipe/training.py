@@ -60,9 +60,6 @@ class RunFiles:
     def checkpoint(self) -> Path:
         return self.root / "checkpoints" / "last.pt"
 
-    def epoch_checkpoint(self, epoch: int) -> Path:
-        return self.root / "checkpoints" / f"epoch_{epoch:03d}.pt"
-
     @property
     def base_weights(self) -> Path:
         return self.root / "base" / "depth_net.safetensors"
@@ -205,16 +202,52 @@ def _load_trainable_state(system: EndoDACSystem, state: dict[str, torch.Tensor],
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state()}
+    state: dict[str, Any] = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
-def _finite_or_raise(output: StageOutput, stage: str, step: int, files: RunFiles) -> float:
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+#: Options a resumed run may change: where it stops, how it logs and what it does afterwards.
+RESUMABLE_CHANGES = frozenset(
+    {"output_dir", "resume", "max_steps", "epochs", "num_workers", "checkpoint_every", "log_every", "evaluate",
+     "export", "eval_data", "eval_data_path", "skip_bad", "data_path"}
+)
+
+
+def _check_resumed_config(saved: dict[str, Any], config: TrainConfig, path: Path) -> None:
+    """Refuse to resume with options that change what is trained (the result would not be a continuation)."""
+    current = config.to_dict()
+    changed = sorted(k for k in current if k not in RESUMABLE_CHANGES and saved.get(k) != current[k])
+    if changed:
+        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed[:6])
+        raise ValueError(
+            f"--resume: {path} was written with other options ({details}). Resume with the run's own options "
+            f"(they are in config.yaml), or start a new run with another --output-dir."
+        )
+
+
+def _finite_or_raise(
+    output: StageOutput, stage: str, step: int, files: RunFiles, accelerator: Optional[Accelerator] = None
+) -> float:
     value = float(output.loss.detach())
-    if not math.isfinite(value):
+    finite = math.isfinite(value)
+    if accelerator is not None and accelerator.num_processes > 1:
+        # Every process must stop together, or the others would wait for it in the gradient all-reduce.
+        flag = torch.tensor([1.0 if finite else 0.0], device=accelerator.device)
+        finite = bool(accelerator.reduce(flag, reduction="sum").item() == accelerator.num_processes)
+    if not finite:
         last = files.checkpoint if files.checkpoint.is_file() else None
         where = f"the last good checkpoint is {last} (resume with --resume)" if last else "no checkpoint was written yet"
         raise TrainingDivergedError(
-            f"the {stage} loss is {value} at step {step}; training stopped, {where}. Lower --lr, or check the data."
+            f"the {stage} loss is {value} at step {step} (on this or another process); training stopped, {where}. "
+            "Lower --lr, or check the data."
         )
     return value
 
@@ -227,7 +260,8 @@ def prepare_run(config: TrainConfig, files: RunFiles, accelerator: Accelerator) 
         )
     if config.resume and not files.checkpoint.exists():
         raise FileNotFoundError(f"--resume: no checkpoint at {files.checkpoint}.")
-    base = build_base_depth_net(config)
+    # On resume the frozen base is read back, not rebuilt from the seed (another torch could draw differently).
+    base = load_base_depth_net(config, files) if config.resume else build_base_depth_net(config)
     if accelerator.is_main_process:
         files.root.mkdir(parents=True, exist_ok=True)
         config.save_yaml(files.config)
@@ -285,6 +319,7 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
         state = load_checkpoint(files.checkpoint)
         if state.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"{files.checkpoint} is not an EndoDAC training checkpoint.")
+        _check_resumed_config(state["config"], config, files.checkpoint)
         _load_trainable_state(system, state["trained"], set(trainable))
         main_opt.load_state_dict(state["optimizers"]["main"])
         main_sched.load_state_dict(state["schedulers"]["main"])
@@ -292,7 +327,7 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
             flow_opt.load_state_dict(state["optimizers"]["flow"])
             flow_sched.load_state_dict(state["schedulers"]["flow"])
         step, epoch, batch_in_epoch = state["step"], state["epoch"], state["batch_in_epoch"]
-        torch.set_rng_state(state["rng"]["torch"])
+        _set_rng_state(state["rng"])
 
     system, main_opt, loader = accelerator.prepare(system, main_opt, loader)
     if flow_opt is not None:
@@ -303,6 +338,8 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
         phases = dvlora.PhaseScheduler(inner.depth, warmup_steps=config.warmup_steps, optimizer=main_opt.optimizer)
         if config.resume:
             phases.load_state_dict(state["phases"])
+    if config.resume and state.get("scaler") is not None and accelerator.scaler is not None:
+        accelerator.scaler.load_state_dict(state["scaler"])
 
     writer = None
     if accelerator.is_main_process:
@@ -326,6 +363,7 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
                 "schedulers": {"main": main_sched.state_dict(), "flow": flow_sched.state_dict() if flow_sched else None},
                 "phases": phases.state_dict() if phases else None,
                 "rng": _rng_state(),
+                "scaler": accelerator.scaler.state_dict() if accelerator.scaler is not None else None,
                 "config": config.to_dict(),
             },
         )
@@ -346,21 +384,22 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
 
     interrupted = False
     while step < total_steps and not interrupted:
-        sampler.set_epoch(epoch)
-        dataset.set_epoch(epoch)
+        # The prepared loader passes its own epoch counter to the sampler and the data set when iterated
+        # (and skip_first_batches copies it), so set it there: data order and augmentation follow the epoch.
+        loader.set_epoch(epoch)
         epoch_loader = accelerator.skip_first_batches(loader, batch_in_epoch) if batch_in_epoch else loader
         for batch in epoch_loader:
             batch: TrainBatch
             if inner.lighting:
                 inner.set_stage_modes("flow")
                 flow_out = system(batch, "flow")
-                _finite_or_raise(flow_out, "optical-flow", step, files)
+                _finite_or_raise(flow_out, "optical-flow", step, files, accelerator)
                 flow_opt.zero_grad(set_to_none=True)
                 accelerator.backward(flow_out.loss)
                 flow_opt.step()
             inner.set_stage_modes("main")
             out = system(batch, "main")
-            loss = _finite_or_raise(out, "main", step, files)
+            loss = _finite_or_raise(out, "main", step, files, accelerator)
             main_opt.zero_grad(set_to_none=True)
             accelerator.backward(out.loss)
             main_opt.step()

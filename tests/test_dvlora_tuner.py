@@ -425,3 +425,15 @@ def test_peft_type_roundtrips_through_config_file(tmp_path) -> None:
     assert isinstance(loaded, DVLoraConfig)
     assert (loaded.r, loaded.lora_alpha, loaded.warmup_steps, loaded.conv_neck_layers) == (8, 8, 7, [1])
     assert loaded.peft_type == dvlora.DVLoraPeftType.DVLORA and loaded.target_modules == {"fc1"}
+
+
+@pytest.mark.parametrize("bias", ["all", "dvlora_only"])
+def test_bias_settings_train_the_biases(bias: str) -> None:
+    torch.manual_seed(0)
+    model = get_peft_model(TwoLinear(), DVLoraConfig(target_modules=["lin0"], bias=bias, init_weights=False, **NO_NECK))
+    model(torch.randn(4, 10)).square().sum().backward()
+    lin0, lin1 = model.base_model.model.lin0, model.base_model.model.lin1
+    assert lin0.base_layer.bias.requires_grad and lin0.base_layer.bias.grad is not None
+    assert lin0.base_layer.bias.grad.abs().sum() > 0 and not lin0.base_layer.weight.requires_grad
+    assert lin1.bias.requires_grad == (bias == "all")
+    assert (lin1.bias.grad is not None) == (bias == "all")

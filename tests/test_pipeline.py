@@ -150,8 +150,11 @@ def test_two_adapters_share_one_depthnet_and_infer_picks_one(runs: dict[str, Pat
         assert result.returncode == 0, result.stderr[-3000:]
         outs[name] = np.load(tmp_path / name / "frame_depth.npy")
     assert not np.allclose(outs["endoscope_a"], outs["endoscope_b"])
-    model = load_model(export, adapter="endoscope_b")
+    model = load_model(export, adapter="endoscope_a")
+    model.set_adapter("endoscope_b")  # switches the DV-LoRA adapter and that endoscope's Pose-Intrinsics net
     single = load_model(runs["b"])
+    for (name, p), q in zip(model.pose.state_dict().items(), single.pose.state_dict().values()):
+        assert torch.equal(p, q), name
     x = torch.from_numpy(np.asarray(_frame(0), dtype=np.float32) / 255).permute(2, 0, 1)[None]
     with torch.no_grad():
         assert torch.allclose(predict_scaled_disparity(model, x), predict_scaled_disparity(single, x), rtol=1e-5)
@@ -165,6 +168,10 @@ def test_export_of_another_architecture_is_refused(runs: dict[str, Path], data: 
     train(other, quiet=True)
     with pytest.raises(ExportError, match="another DepthNet"):
         export_run(tmp_path / "other", export, adapter_name="other")
+    # same architecture, another random base (another seed): refused too
+    train(tiny_config(data, tmp_path / "seed", max_steps=1, seed=99), quiet=True)
+    with pytest.raises(ExportError, match="another DepthNet"):
+        export_run(tmp_path / "seed", export, adapter_name="seed")
     # an adapter folder copied into an export of another architecture fails on load, naming the layer
     info = json.loads((export / "endodac_export.json").read_text())
     info["depth_net"]["encoder"]["embed_dim"] = 192

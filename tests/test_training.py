@@ -77,19 +77,23 @@ def _trained(run: Path) -> dict[str, torch.Tensor]:
 
 
 def test_interrupt_and_resume_equals_uninterrupted(data: Path, tmp_path: Path) -> None:
-    steps = dict(max_steps=5, warmup_steps=3, checkpoint_every=2)
+    # 28 training samples, batch 4: 7 steps per epoch, so the cut (step 8) and the resumption are in epoch 1
+    steps = dict(max_steps=9, warmup_steps=3, checkpoint_every=2, batch_size=4, lighting=False)
     full = train(tiny_config(data, tmp_path / "full", **steps), quiet=True)
-    partial = train(tiny_config(data, tmp_path / "cut", **steps), stop_after=2, quiet=True)
-    assert partial.steps == 2
+    partial = train(tiny_config(data, tmp_path / "cut", **steps), stop_after=8, quiet=True)
+    assert partial.steps == 8 and partial.epochs_done == 1
     resumed = train(tiny_config(data, tmp_path / "cut", resume=True, **steps), quiet=True)
-    assert resumed.steps == full.steps == 5 and resumed.phase == full.phase == "vector"
+    assert resumed.steps == full.steps == 9 and resumed.phase == full.phase == "vector"
     a, b = _trained(tmp_path / "full"), _trained(tmp_path / "cut")
     assert a.keys() == b.keys()
     different = [k for k in a if not torch.equal(a[k], b[k])]
     assert not different, f"{len(different)} tensors differ after resuming, e.g. {different[:3]}"
-    assert any(".dvlora_A." in k and not torch.equal(a[k], _initial_state(tiny_config(data, tmp_path / "x"))[k]) for k in a)
+    initial = _initial_state(tiny_config(data, tmp_path / "x", **steps))
+    assert any(".dvlora_A." in k and not torch.equal(a[k], initial[k]) for k in a)
     state = load_checkpoint(RunFiles(tmp_path / "cut").checkpoint)
-    assert state["step"] == 5 and state["phases"]["num_steps"] == 5
+    assert state["step"] == 9 and state["phases"]["num_steps"] == 9 and state["epoch"] == 1
+    with pytest.raises(ValueError, match=r"other options \(lr"):
+        train(tiny_config(data, tmp_path / "cut", resume=True, lr=1.0, **{**steps, "max_steps": 10}), quiet=True)
 
 
 def test_refuses_to_overwrite_a_run_and_resume_needs_a_checkpoint(data: Path, tmp_path: Path) -> None:
@@ -225,3 +229,16 @@ def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path
     relative = {name: (d / n) ** 0.5 for name, (d, n) in sums.items()}
     assert set(relative) == {"depth", "pose", "position", "transform"}
     assert relative["depth"] < 1e-5 and max(relative.values()) < 1e-3, relative
+
+
+def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    first = _cli(*_common_flags(data), "--max-steps", "2", "--warmup-steps", "1", "--output-dir", str(run), cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]
+    again = _cli("--output-dir", str(run), "--resume", "--max-steps", "3", cwd=tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert load_checkpoint(RunFiles(run).checkpoint)["step"] == 3
+    info = (run / "export" / "endodac_export.json").read_text()
+    assert '"step": 3' in info
+    changed = _cli("--output-dir", str(run), "--resume", "--max-steps", "4", "--lr", "0.5", cwd=tmp_path)
+    assert changed.returncode != 0 and "other options" in changed.stderr
