@@ -90,10 +90,10 @@ class DVLoraModel(BaseTuner):
             config.layers_pattern = backbone.block_container
 
         if config.conv_neck_layers is None:
-            backbone = require_vit_backbone(model, "ConvNeck (on by default)")
+            backbone = backbone or require_vit_backbone(model, "ConvNeck (on by default)")
             config.conv_neck_layers = default_conv_neck_layers(backbone.num_blocks)
         elif config.conv_neck_layers:
-            backbone = require_vit_backbone(model, "ConvNeck")
+            backbone = backbone or require_vit_backbone(model, "ConvNeck")
             last = max(config.conv_neck_layers)
             if last >= backbone.num_blocks:
                 raise ValueError(

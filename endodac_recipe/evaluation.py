@@ -66,11 +66,10 @@ def evaluate_depth(
     """Depth metrics on one data set with its published caps (synthetic: SCARED's)."""
     height, width = model.input_size
     dataset = build_depth_eval_dataset(kind, path, height=height, width=width, split=split)
-    cap = tuple(getattr(dataset, "depth_cap_mm", DEPTH_CAPS_MM.get(kind, (1e-3, 150.0))))
     if kind in DEPTH_CAPS_MM:
         protocol = DepthProtocol.for_dataset(kind, split)
-    else:
-        protocol = DepthProtocol(kind, split, min_depth=cap[0], max_depth=cap[1])
+    else:  # synthetic: the caps its data set states (SCARED's)
+        protocol = DepthProtocol(kind, split, *dataset.depth_cap_mm)
     evaluation = DepthEvaluation(protocol)
     loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate_depth_eval)
     for batch in tqdm(loader, desc=f"depth {kind}/{split}", disable=quiet):

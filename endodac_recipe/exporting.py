@@ -241,7 +241,7 @@ def export_run(
         "intrinsics_mode": config.intrinsics,
     }
     if merge:
-        merged = _merged_depth_net(system.depth, config)
+        merged = _merged_depth_net(system.depth)
         path = out / "merged" / f"{adapter_name}.safetensors"
         save_safetensors(path, merged.state_dict(), metadata={"format": "endodac-merged-depthnet"})
         info["merged"][adapter_name] = {
@@ -313,7 +313,7 @@ def _neck_description(depth: nn.Module, config: TrainConfig) -> Optional[dict[st
     }
 
 
-def _merged_depth_net(depth: nn.Module, config: TrainConfig) -> DepthNet:
+def _merged_depth_net(depth: nn.Module) -> DepthNet:
     import copy
 
     if isinstance(depth, peft.PeftModel):
@@ -473,23 +473,28 @@ def load_model(path: Path | str, adapter: Optional[str] = None, merged: bool = F
     if (path / "config.yaml").is_file():
         from endodac_recipe.training import load_trained_system
 
-        system, config, _ = load_trained_system(path)
         if adapter not in (None, "default"):
             raise ExportError(f"a training run holds one adapter ('default'), not {adapter!r}.")
-        summary = path / "metrics.json"
-        intrinsics = learned_intrinsics(json.loads(summary.read_text())) if summary.is_file() else None
-        return LoadedModel(
-            depth=system.depth.eval(),
-            pose=system.pose.eval(),
-            input_size=(config.height, config.width),
-            min_depth=config.min_depth,
-            max_depth=config.max_depth,
-            intrinsics=tuple(intrinsics) if intrinsics else None,
-            adapter="default",
-            adapters=["default"],
-            source=path,
-        )
+        system, config, _ = load_trained_system(path)
+        return model_of_run(system, config, path)
     raise ExportError(f"{path} is neither an EndoDAC export ({EXPORT_JSON}) nor a training run (config.yaml).")
+
+
+def model_of_run(system: nn.Module, config: TrainConfig, run_dir: Path) -> LoadedModel:
+    """A :class:`LoadedModel` over a run's networks already in memory (e.g. right after training)."""
+    summary = Path(run_dir) / "metrics.json"
+    intrinsics = learned_intrinsics(json.loads(summary.read_text())) if summary.is_file() else None
+    return LoadedModel(
+        depth=system.depth.eval(),
+        pose=system.pose.eval(),
+        input_size=(config.height, config.width),
+        min_depth=config.min_depth,
+        max_depth=config.max_depth,
+        intrinsics=tuple(intrinsics) if intrinsics else None,
+        adapter="default",
+        adapters=["default"],
+        source=Path(run_dir),
+    )
 
 
 def print_sizes(folder: Path | str, stream=sys.stdout) -> None:

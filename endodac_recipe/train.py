@@ -49,7 +49,7 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
     )
     metrics = None
     if config.evaluate:
-        metrics = _evaluate_after_training(config, files, written)
+        metrics = _evaluate_after_training(config, files, written, result.system)
     if config.export:
         from endodac_recipe.exporting import export_run, print_sizes
 
@@ -68,11 +68,11 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
     return written
 
 
-def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path]) -> Optional[dict]:
+def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path], system) -> Optional[dict]:
     import json
 
     from endodac_recipe.evaluation import evaluate_model
-    from endodac_recipe.exporting import load_model
+    from endodac_recipe.exporting import model_of_run
     from endodac_recipe.training import resolve_data_path
 
     kind = config.eval_data or config.data
@@ -86,7 +86,8 @@ def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path
     else:
         print(f"no evaluation: --eval-data {kind} needs --eval-data-path.")
         return None
-    report = evaluate_model(load_model(files.root), kind, path, files.root, label=files.root.name,
+    # The networks just trained, not a reload from disk (the last checkpoint holds the same tensors).
+    report = evaluate_model(model_of_run(system, config, files.root), kind, path, files.root, label=files.root.name,
                             meta={"run": str(files.root)})
     print(report.markdown)
     written["metrics"] = report.json_path

@@ -188,8 +188,8 @@ def test_delete_and_switch_adapters_with_different_necks() -> None:
     base = tiny_timm_vit()
     clean = copy.deepcopy(base)
     x = torch.randn(1, 3, 42, 42)
-    with torch.no_grad():
-        base_out = base(x)
+    with torch.no_grad():  # all tokens: the head reads only the class token, which the last neck never reaches
+        base_out = base.forward_features(x)
     model = get_peft_model(base, DVLoraConfig(conv_neck_layers=[1]))
     model.add_adapter("two", DVLoraConfig(conv_neck_layers=[0, 3]))
     _set_necks_nonzero(model)
@@ -197,19 +197,18 @@ def test_delete_and_switch_adapters_with_different_necks() -> None:
     assert list(blocks[1].conv_neck.dvlora_neck) == ["default"]
     assert list(blocks[0].conv_neck.dvlora_neck) == ["two"] and list(blocks[3].conv_neck.dvlora_neck) == ["two"]
     with torch.no_grad():
-        out_default = model(x)
+        out_default = model.forward_features(x)
         model.set_adapter("two")
-        out_two = model(x)
-        # independent check of "two": its necks alone, applied to a copy of the base
-        reference = copy.deepcopy(base)
+        out_two = model.forward_features(x)
+        # independent check of "two": its necks alone, applied to an unadapted copy of the base
         for i in (0, 3):
             neck = blocks[i].conv_neck.dvlora_neck["two"]
-            reference.blocks[i].register_forward_hook(
+            clean.blocks[i].register_forward_hook(
                 lambda m, a, out, neck=neck: dvlora.add_neck_residuals(out, [neck], (3, 3), 1)
             )
-        assert (out_two - reference(x)).abs().max() <= 1e-5
+        assert (out_two - clean.forward_features(x)).abs().max() <= 1e-5
         model.set_adapter("default")
-        assert torch.equal(model(x), out_default)
+        assert torch.equal(model.forward_features(x), out_default)
         assert not torch.allclose(out_default, out_two) and not torch.allclose(out_default, base_out)
     model.delete_adapter("two")
     assert "two" not in blocks[0].conv_neck.dvlora_neck and "two" not in blocks[3].conv_neck.dvlora_neck

@@ -297,7 +297,7 @@ def test_phase_schedule_with_one_adamw_built_before_the_loop() -> None:
 
 def test_phase_survives_disable_adapter_and_restores_from_state() -> None:
     model = get_peft_model(tiny_timm_vit(dim=32, depth=2), DVLoraConfig(warmup_steps=2, **NO_NECK))
-    scheduler = dvlora.PhaseScheduler(model)
+    dvlora.PhaseScheduler(model)  # sets the "lora" phase
     with model.disable_adapter():
         pass
     layer = model.base_model.model.blocks[0].mlp.fc1

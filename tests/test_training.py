@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -233,8 +234,13 @@ def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path
 
 def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    first = _cli(*_common_flags(data), "--max-steps", "2", "--warmup-steps", "1", "--output-dir", str(run), cwd=tmp_path)
+    first = _cli(*_common_flags(data), "--max-steps", "2", "--warmup-steps", "1", "--evaluate", "on",
+                 "--output-dir", str(run), cwd=tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
+    # the evaluation after training: the paper's table printed and written, learned intrinsics in the export
+    assert "| Abs Rel" in first.stdout and (run / "metrics.json").is_file() and (run / "metrics.md").is_file()
+    exported = json.loads((run / "export" / "endodac_export.json").read_text())["adapters"]["default"]
+    assert exported["intrinsics"] is not None and len(exported["intrinsics"]) == 4
     again = _cli("--output-dir", str(run), "--resume", "--max-steps", "3", cwd=tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
     assert load_checkpoint(RunFiles(run).checkpoint)["step"] == 3

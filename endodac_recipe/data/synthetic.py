@@ -501,7 +501,7 @@ class SyntheticScene:
 
     # ----------------------------------------------------------------- trajectory
     def _trajectory(self, rng: np.random.Generator) -> None:
-        cfg, tr, sc = self.config, self.config.trajectory, self.config.surface
+        tr, sc = self.config.trajectory, self.config.surface
         n = self.num_frames
         t = np.arange(n, dtype=np.float64)
 
