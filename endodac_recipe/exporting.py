@@ -176,15 +176,24 @@ def export_run(
     include_base: bool = False,
     metrics: Optional[dict[str, Any]] = None,
     command: Optional[str] = None,
+    onnx: bool = False,
 ) -> Path:
     """Export a training run (see the module docstring). Returns the export folder.
+
+    ``onnx=True`` (implies ``merge``) also writes ``onnx/<name>/depth_net.onnx`` (see :mod:`endodac_recipe.deploy`).
 
     Raises:
         ExportError: the folder already holds an export of another DepthNet (architecture or base
             weights), or already has an adapter of that name.
+        MissingExtraError: ``onnx=True`` without onnx / onnxruntime installed.
     """
     from endodac_recipe.training import RunFiles, load_trained_system
 
+    if onnx:
+        from endodac_recipe.deploy import require_extra
+
+        require_extra()  # before any file is written
+        merge = True
     run = RunFiles(Path(run_dir))
     system, config, state = load_trained_system(run.root)
     out = Path(output_dir)
@@ -212,10 +221,12 @@ def export_run(
         "max_depth": config.max_depth,
         "adapters": {},
         "merged": {},
+        "onnx": {},
     }
     if (out / EXPORT_JSON).is_file():
         existing = _read_json(out)
         info["adapters"], info["merged"] = existing["adapters"], existing["merged"]
+        info["onnx"] = existing.get("onnx", {})
 
     folder = out / "adapters" / adapter_name
     folder.mkdir(parents=True, exist_ok=True)
@@ -248,6 +259,10 @@ def export_run(
             "path": f"merged/{adapter_name}.safetensors",
             "conv_neck": _neck_description(system.depth, config),
         }
+    if onnx:
+        from endodac_recipe.deploy import export_adapter_onnx
+
+        info["onnx"][adapter_name] = export_adapter_onnx(merged, out, adapter_name, config, run.root)
     (out / EXPORT_JSON).write_text(json.dumps(info, indent=2))
     (out / "README.md").write_text(model_card(info, config, metrics, command))
     return out
@@ -366,6 +381,10 @@ def model_card(info: dict[str, Any], config: TrainConfig, metrics: Optional[dict
         "```",
         "",
     ]
+    if info.get("onnx"):
+        from endodac_recipe.deploy import onnx_card_section
+
+        lines += onnx_card_section(info["onnx"])
     return "\n".join(lines)
 
 

@@ -20,6 +20,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--output", required=True, help="Output folder.")
     parser.add_argument("--adapter", help="Named adapter of the export to use (one per endoscope).")
     parser.add_argument("--merged", action="store_true", help="Use the export's merged DepthNet (no PEFT at run time).")
+    parser.add_argument("--runtime", choices=["torch", "onnx"], default="torch",
+                        help="torch (default), or onnx: the export's depth_net.onnx through onnxruntime (needs dvlora[deploy]).")
     parser.add_argument("--format", nargs="+", default=["png"], choices=["png", "npy"], help="Depth file format(s).")
     parser.add_argument("--no-preview", action="store_true", help="Do not write colour-mapped previews.")
     parser.add_argument("--video", action="store_true", help="Also write side_by_side.mp4 (input | depth).")
@@ -32,14 +34,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
+    from endodac_recipe.deploy import MissingExtraError, load_onnx_model
     from endodac_recipe.exporting import ExportError, load_model
     from endodac_recipe.inference import InputError, run_inference
 
     try:
-        model = load_model(args.model, adapter=args.adapter, merged=args.merged)
+        if args.runtime == "onnx":
+            model = load_onnx_model(args.model, adapter=args.adapter)
+        else:
+            model = load_model(args.model, adapter=args.adapter, merged=args.merged)
         report = run_inference(model, args.input, args.output, formats=args.format, preview=not args.no_preview,
                                video=args.video, ply=args.ply, intrinsics=args.intrinsics, batch_size=args.batch_size)
-    except (ExportError, InputError, ValueError, FileNotFoundError) as error:
+    except (ExportError, InputError, ValueError, FileNotFoundError, MissingExtraError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"{report.frames} frames in {report.seconds:.1f} s ({report.fps:.2f} frames/s), adapter "
