@@ -11,20 +11,29 @@ all that inference needs (``scales=(0,)``). The paper's Table 1 gives 13.8 ms ag
 Runs are interleaved (one of each per round) and the median is reported, so that load from other
 processes on a shared CPU affects both sides alike.
 
+A second table puts the merged DepthNet exported to ONNX (``endodac_recipe.deploy.export_onnx``: scale-0
+disparity and depth, the ViT's resize inside) on onnxruntime's CPU provider, with torch's thread count,
+beside the same network in PyTorch eager, interleaved in the same way (needs ``dvlora[deploy]``;
+``--no-onnxruntime`` skips it).
+
     python benchmarks/depthnet_speed.py                       # vits and vitb, input 224 x 280
     python benchmarks/depthnet_speed.py --endodac-input 256 320   # also the reference's 256 x 320 frames
     python benchmarks/depthnet_speed.py --threads 1 --clock process  # steadier on a busy shared CPU
+    python benchmarks/depthnet_speed.py --encoders vits --endodac-input 256 320  # ONNX at 224x280 and 256x320
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import importlib.util
 import platform
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -67,6 +76,36 @@ def merged_endodac(net: DepthNet) -> DepthNet:
     return merged.eval()
 
 
+def onnxruntime_table(encoders: list[str], sizes: list[tuple[int, int]], vit_size: tuple[int, int], batch: int,
+                      rounds: int, warmup: int, clock: Callable[[], float]) -> None:
+    """Print PyTorch eager against onnxruntime (CPU provider) for the merged DepthNet, interleaved, per encoder and size.
+
+    Both sides compute the same thing: the scale-0 disparity and its depth for (batch, 3, H, W) frames.
+    """
+    from endodac_recipe.deploy import DeployableDepthNet, OnnxDepthNet, export_onnx
+
+    print(f"\nmerged EndoDAC, scale 0 + depth: PyTorch eager vs onnxruntime (CPU provider, {torch.get_num_threads()} threads)")
+    header = f"{'encoder':<8}{'input':>10}{'PyTorch eager ms':>19}{'onnxruntime ms':>18}{'ratio':>8}"
+    print(header)
+    print("-" * len(header))
+    torch.manual_seed(0)
+    for encoder in encoders:
+        merged = merged_endodac(build_depth_net(encoder, vit_size=vit_size).eval())
+        eager = DeployableDepthNet(merged, min_depth=0.1, max_depth=150.0)
+        for size in sizes:
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / "depth_net.onnx"
+                export_onnx(merged, path, input_size=size, min_depth=0.1, max_depth=150.0)
+                runtime = OnnxDepthNet(path, providers=["CPUExecutionProvider"], threads=torch.get_num_threads())
+                images = torch.rand(batch, 3, *size)
+                array = images.numpy()
+                with torch.inference_mode():
+                    pt, ort = _interleaved([lambda: eager(images), lambda: runtime.run(array)], rounds=rounds,
+                                           warmup=warmup, clock=clock)
+            print(f"{encoder:<8}{'x'.join(map(str, size)):>10}{pt.median_ms:>13.1f} ±{pt.iqr_ms:<4.1f}"
+                  f"{ort.median_ms:>12.1f} ±{ort.iqr_ms:<4.1f}{ort.median_ms / pt.median_ms:>7.2f}x")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--encoders", nargs="+", default=["vits", "vitb"], choices=["vits", "vitb", "vitl"])
@@ -89,6 +128,7 @@ def main(argv: list[str] | None = None) -> None:
         default="wall",
         help="wall: elapsed time; process: this process's CPU time, steadier on a shared machine with --threads 1",
     )
+    parser.add_argument("--no-onnxruntime", action="store_true", help="skip the onnxruntime table")
     args = parser.parse_args(argv)
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     if args.threads is not None:
@@ -135,6 +175,12 @@ def main(argv: list[str] | None = None) -> None:
         "(± is the interquartile range; DA always runs at the ViT size, EndoDAC on the 'input' frames;\n"
         " 'EndoDAC merged' runs all four decoders (training output), 'scale 0 only' the finest (inference))"
     )
+    if not args.no_onnxruntime:
+        if importlib.util.find_spec("onnxruntime") is None or importlib.util.find_spec("onnx") is None:
+            print("\n(onnxruntime table skipped: pip install 'dvlora[deploy]')")
+        else:
+            sizes = [vit_size] + ([tuple(args.endodac_input)] if args.endodac_input is not None else [])
+            onnxruntime_table(args.encoders, sizes, vit_size, args.batch, args.rounds, args.warmup, clock)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,8 @@ import peft
 import torch
 from torch import nn
 
+from endodac_recipe.config import TrainConfig
+from endodac_recipe.exporting import EXPORT_JSON, ExportError, LoadedModel, _load_pose, _read_json
 from endodac_recipe.geometry import disp_to_depth
 from endodac_recipe.models import DepthNet, MultiScaleOutput, dinov2_interpolate_pos_embed
 from endodac_recipe.models.depth_net import PATCH_SIZE
@@ -153,7 +155,7 @@ def export_onnx(
         MissingExtraError: onnx or onnxruntime is not installed.
         TypeError: ``net`` still carries PEFT adapters (or is not a DepthNet).
         ValueError: ``net`` is not float32 on the CPU.
-        RuntimeError: onnxruntime disagrees with PyTorch by more than :data:`PARITY_TOLERANCE`.
+        ExportError: onnxruntime disagrees with PyTorch by more than :data:`PARITY_TOLERANCE` (no file is kept).
     """
     onnx = require("onnx")
     require_extra()
@@ -207,7 +209,7 @@ def export_onnx(
     difference = float(np.abs(got - expected).max() / max(float(np.abs(expected).max()), 1e-12))
     if not difference <= PARITY_TOLERANCE:
         path.unlink()
-        raise RuntimeError(
+        raise ExportError(
             f"onnxruntime's disparity differs from PyTorch's by {difference:.2e} of the largest disparity "
             f"(tolerance {PARITY_TOLERANCE:g}); the ONNX file was not kept."
         )
@@ -220,10 +222,12 @@ def export_onnx(
     }
 
 
-def export_adapter_onnx(merged: DepthNet, out: Path, adapter_name: str, config: Any, run_dir: Path) -> dict[str, Any]:
+def export_adapter_onnx(
+    merged: DepthNet, out: Path, adapter_name: str, config: TrainConfig, run_dir: Path
+) -> dict[str, Any]:
     """Write ``out/onnx/<adapter_name>/depth_net.onnx`` for an export; returns its ``endodac_export.json`` entry.
 
-    ``config`` is the run's :class:`~endodac_recipe.config.TrainConfig` (frame size and depth range).
+    The frame size and depth range are the run's (``config``).
     """
     relative = f"onnx/{adapter_name}/{ONNX_FILE}"
     described = export_onnx(
@@ -275,15 +279,13 @@ class OnnxDepthNet(nn.Module):
         return MultiScaleOutput(disparities=[torch.from_numpy(disparity)], scales=(0,))
 
 
-def load_onnx_model(path: Path | str, adapter: str | None = None, providers: Sequence[str] | None = None):
-    """A :class:`~endodac_recipe.exporting.LoadedModel` whose DepthNet is the export's ONNX file of ``adapter``.
+def load_onnx_model(path: Path | str, adapter: str | None = None, providers: Sequence[str] | None = None) -> LoadedModel:
+    """A :class:`LoadedModel` whose DepthNet is the export's ONNX file of ``adapter`` (default: the first).
 
     Raises:
         ExportError: ``path`` is not an export, or holds no ONNX model for that adapter.
         MissingExtraError: onnxruntime is not installed.
     """
-    from endodac_recipe.exporting import EXPORT_JSON, ExportError, LoadedModel, _load_pose, _read_json
-
     require("onnxruntime")
     folder = Path(path)
     if not (folder / EXPORT_JSON).is_file():

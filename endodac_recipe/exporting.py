@@ -10,6 +10,7 @@ An export folder::
     adapters/<name>/adapter_model.safetensors
     adapters/<name>/pose_intrinsics.safetensors   the Pose-Intrinsics net
     merged/<name>.safetensors            with --merge: one DepthNet state dict, adapters merged
+    onnx/<name>/depth_net.onnx           with --onnx: that DepthNet as ONNX (see endodac_recipe.deploy)
 
 Several adapters (one per endoscope) share one frozen DepthNet: export each run into the same folder
 under its own ``--adapter-name``; ``load_model(folder, adapter=NAME)`` picks one (PEFT named adapters).

@@ -87,12 +87,17 @@ def test_onnxruntime_matches_the_merged_depthnet_at_two_batch_sizes(tmp_path: Pa
         runtime(torch.rand(1, 3, 56, 70))
 
 
-def test_export_onnx_refuses_an_unmerged_model(tmp_path: Path) -> None:
+def test_export_onnx_refuses_an_unmerged_model_and_a_failed_check(tmp_path: Path, monkeypatch) -> None:
     torch.manual_seed(0)
     adapted = apply_dvlora(build_depth_net(TINY, vit_size=(56, 70)), r=4)
     with pytest.raises(TypeError, match="merge_and_unload"):
         export_onnx(adapted, tmp_path / "x.onnx", input_size=FRAME, min_depth=0.1, max_depth=150.0)
     assert not (tmp_path / "x.onnx").exists()
+    # a parity check that cannot pass: the file must not be left behind
+    monkeypatch.setattr("endodac_recipe.deploy.PARITY_TOLERANCE", -1.0)
+    with pytest.raises(ExportError, match="was not kept"):
+        export_onnx(adapted.merge_and_unload(), tmp_path / "y.onnx", input_size=FRAME, min_depth=0.1, max_depth=150.0)
+    assert not (tmp_path / "y.onnx").exists()
 
 
 @pytest.fixture(scope="module")
