@@ -2,8 +2,9 @@
 
 Subcommands:
 
-* ``synthetic --output DIR --frames N [--seed S]``: render the synthetic endoscopy data set (exact
-  depth, pose and intrinsics) and print the generation speed in frames/s.
+* ``synthetic --output DIR [--domain default|source|target] [--frames N] [--seed S] [--scenes ...]``:
+  render a synthetic endoscopy data set (exact depth, pose and intrinsics) and print the generation
+  speed in frames/s.
 * ``scared --raw DIR --output DIR [--splits DIR]``: convert the raw SCARED release (rgb.mp4 stacked
   stereo, scene_points and frame_data archives) and export ``gt_depths.npz`` / ``gt_poses_*.npz``.
 """
@@ -16,7 +17,14 @@ from collections.abc import Sequence
 
 from .data.errors import DataError
 from .data.scared_raw import prepare_scared
-from .data.synthetic import SurfaceConfig, SyntheticConfig, generate_synthetic_dataset
+from .data.synthetic import (
+    DEFAULT_SCENES,
+    SCENE_STYLES,
+    SYNTHETIC_DOMAINS,
+    SyntheticConfig,
+    generate_synthetic_dataset,
+    synthetic_domain,
+)
 
 __all__ = ["build_parser", "main"]
 
@@ -36,33 +44,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     defaults = SyntheticConfig()
     syn.add_argument("--output", required=True, help="data root to create")
+    syn.add_argument(
+        "--domain",
+        choices=SYNTHETIC_DOMAINS,
+        default="default",
+        help="default: the default scene mix; source: the foundation model's stand-in pretraining data (varied "
+        "texture and light, one camera); target: another endoscope (other intrinsics, lens, light, tissue)",
+    )
     syn.add_argument("--frames", type=int, default=defaults.num_frames, help="total frames (default %(default)s)")
     syn.add_argument("--seed", type=int, default=defaults.seed, help="random seed (default %(default)s)")
-    syn.add_argument("--sequences", type=int, default=defaults.num_sequences, help="sequences (default %(default)s)")
-    syn.add_argument(
-        "--val-sequences", type=int, default=defaults.val_sequences, help="val sequences (default %(default)s)"
-    )
-    syn.add_argument(
-        "--test-sequences",
-        type=int,
-        default=defaults.test_sequences,
-        help="test / pose sequences, 0-2 (default %(default)s)",
-    )
     syn.add_argument("--width", type=int, default=defaults.width, help="frame width (default %(default)s)")
     syn.add_argument("--height", type=int, default=defaults.height, help="frame height (default %(default)s)")
-    syn.add_argument("--surface", choices=("heightfield", "tube"), default="heightfield", help="scene geometry")
+    # The options below default to the domain's values.
+    syn.add_argument("--sequences", type=int, help=f"sequences (default: {defaults.num_sequences}; source: by frames)")
+    syn.add_argument("--val-sequences", type=int, help=f"val sequences (default {defaults.val_sequences})")
+    syn.add_argument(
+        "--test-sequences", type=int, help=f"test sequences, the first two also pose sequences (default {defaults.test_sequences})"
+    )
+    syn.add_argument(
+        "--scenes",
+        nargs="+",
+        choices=SCENE_STYLES,
+        help=f"scene styles cycled over the sequences (default: {' '.join(DEFAULT_SCENES)}; heightfield: the flat wall)",
+    )
     syn.add_argument(
         "--scene-points",
         choices=("all", "eval"),
-        default=defaults.scene_points,
-        help="write scene_points TIFFs for every frame or only val/test sequences (default %(default)s)",
+        help="write scene_points TIFFs for every frame or only val/test sequences (default eval)",
     )
-    syn.add_argument(
-        "--noise", type=float, default=defaults.noise_std, help="noise std on [0, 1] (default %(default)s)"
-    )
-    syn.add_argument(
-        "--vignetting", type=float, default=defaults.vignetting, help="corner darkening (default %(default)s)"
-    )
+    syn.add_argument("--noise", type=float, help=f"noise std on [0, 1] (default {defaults.noise_std})")
+    syn.add_argument("--vignetting", type=float, help=f"corner darkening (default {defaults.vignetting})")
     syn.add_argument("--overwrite", action="store_true", help="replace OUTPUT if it is not empty")
     sca = sub.add_parser(
         "scared",
@@ -83,18 +94,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "synthetic":
-            config = SyntheticConfig(
+            options = {
+                "num_sequences": args.sequences,
+                "val_sequences": args.val_sequences,
+                "test_sequences": args.test_sequences,
+                "scenes": tuple(args.scenes) if args.scenes else None,
+                "scene_points": args.scene_points,
+                "noise_std": args.noise,
+                "vignetting": args.vignetting,
+            }
+            config = synthetic_domain(
+                args.domain,
+                num_frames=args.frames,
                 width=args.width,
                 height=args.height,
-                num_frames=args.frames,
-                num_sequences=args.sequences,
-                val_sequences=args.val_sequences,
-                test_sequences=args.test_sequences,
                 seed=args.seed,
-                noise_std=args.noise,
-                vignetting=args.vignetting,
-                scene_points=args.scene_points,
-                surface=SurfaceConfig(kind=args.surface),
+                **{k: v for k, v in options.items() if v is not None},
             )
             report = generate_synthetic_dataset(args.output, config, overwrite=args.overwrite, progress=True)
             print(

@@ -114,12 +114,13 @@ class EpochSampler(Sampler[int]):
 def resolve_data_path(config: TrainConfig) -> Path:
     """The training data root; the synthetic default is generated on first use."""
     if config.data == "synthetic":
-        from endodac_recipe.data.synthetic import _MARKER, SyntheticConfig, default_synthetic_root
+        from endodac_recipe.data.synthetic import MARKER, SyntheticConfig
 
-        root = Path(config.data_path) if config.data_path else default_synthetic_root()
-        if config.data_path and not config.synthetic_frames and (root / _MARKER).is_file():
+        root = Path(config.data_path) if config.data_path else None
+        if root is not None and not config.synthetic_frames and (root / MARKER).is_file():
             return root  # a complete synthetic data set, whatever its generator config
         synthetic = SyntheticConfig(num_frames=config.synthetic_frames) if config.synthetic_frames else None
+        # Without --data-path every generator config has its own cache folder (synthetic_cache_root).
         return ensure_synthetic_dataset(root, synthetic)
     if not config.data_path:
         raise ValueError(f"--data {config.data} needs --data-path (the data root, video file or frame folder).")

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from endodac_recipe.data import (
+    SCENE_STYLES,
     DataError,
     LightConfig,
     SurfaceConfig,
@@ -55,7 +56,7 @@ def _camera_rays(config: SyntheticConfig) -> np.ndarray:
 
 
 def test_flat_surface_depth_matches_ray_plane_intersection() -> None:
-    config = SyntheticConfig(width=48, height=40, surface=FLAT, noise_std=0.0)
+    config = SyntheticConfig(width=48, height=40, scenes=("heightfield",), surface=FLAT, noise_std=0.0)
     scene = SyntheticScene(config, 3, 4)
     c2s = _pose(_rotation_x(12.0) @ _rotation_y(-7.0), (2.0, -3.0, 4.0))
     frame = scene.render(c2s)
@@ -70,8 +71,8 @@ def test_flat_surface_depth_matches_ray_plane_intersection() -> None:
 
 
 def test_tube_depth_matches_cylinder_and_end_wall_intersection() -> None:
-    surface = SurfaceConfig(kind="tube", amplitude_mm=0.0, distance_jitter=0.0, tube_bump=0.0, tube_radius_mm=20.0)
-    config = SyntheticConfig(width=40, height=32, surface=surface, noise_std=0.0)
+    surface = SurfaceConfig(amplitude_mm=0.0, distance_jitter=0.0, tube_bump=0.0, tube_radius_mm=20.0)
+    config = SyntheticConfig(width=40, height=32, scenes=("tube",), surface=surface, noise_std=0.0)
     scene = SyntheticScene(config, 1, 4)
     c2s = _pose(_rotation_y(5.0), (1.5, -1.0, 0.0))
     frame = scene.render(c2s)
@@ -158,7 +159,9 @@ def test_ground_truth_warp_beats_wrong_pose(small_dataset: tuple[Path, Synthetic
 def test_inverse_square_falloff_and_specular_highlight() -> None:
     plain = TextureConfig(blotch_strength=0.0, fat_fraction=0.0, vessel_strength=0.0, grain_strength=0.0)
     light = LightConfig(ambient=0.0, specular=0.0, gamma=1.0, power=0.3, reference_distance_mm=50.0)
-    config = SyntheticConfig(width=33, height=33, surface=FLAT, texture=plain, light=light, noise_std=0.0, vignetting=0.0)
+    config = SyntheticConfig(
+        width=33, height=33, scenes=("heightfield",), surface=FLAT, texture=plain, light=light, noise_std=0.0, vignetting=0.0
+    )
     scene = SyntheticScene(config, 0, 2)
     distances = (40.0, 60.0)
     centre = []
@@ -177,19 +180,25 @@ def test_inverse_square_falloff_and_specular_highlight() -> None:
     assert abs(spec_img[0, 0].mean() - spec_img[16, 16].mean()) > 10  # and it is local
 
 
-def test_default_scene_depth_range_and_motion_per_frame() -> None:
+@pytest.mark.parametrize("style", SCENE_STYLES)
+def test_scene_depth_range_and_motion_per_frame(style: str) -> None:
     config = SyntheticConfig(width=64, height=52)
-    for seed in range(3):
-        scene = SyntheticScene(config, (seed, 0), 120)
+    for seed in range(2):
+        scene = SyntheticScene(config, (seed, 0), 120, style)
         depths = [scene.render(scene.camera_to_scene(i)).depth for i in (0, 60, 119)]
-        assert 30.0 <= min(d.min() for d in depths) and max(d.max() for d in depths) <= 150.0
+        assert 8.0 <= min(d.min() for d in depths)  # never inside the tissue
+        assert np.median(np.concatenate([d.ravel() for d in depths])) <= 150.0  # mostly inside the caps
         steps, angles = [], []
         for i in range(119):
             rel = scene.world_to_camera(i + 1) @ np.linalg.inv(scene.world_to_camera(i))
             steps.append(np.linalg.norm(rel[:3, 3]))
             angles.append(math.degrees(math.acos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1))))
         assert np.mean(steps) == pytest.approx(config.trajectory.speed_mm_per_frame, rel=0.02)
-        assert np.mean(angles) == pytest.approx(config.trajectory.rotation_deg_per_frame, rel=0.1)
+        # 'oblique' may damp the rotation to keep its rays off the grazing angle.
+        target = config.trajectory.rotation_deg_per_frame
+        assert 0.5 * target <= np.mean(angles) <= 1.1 * target
+        if style != "oblique":
+            assert np.mean(angles) == pytest.approx(target, rel=0.1)
         assert max(steps) < 3.0 and max(angles) < 1.0  # smooth: no jumps
 
 
@@ -303,11 +312,11 @@ def test_config_validation_errors() -> None:
         SyntheticConfig(num_frames=8, num_sequences=3, test_sequences=1)
     with pytest.raises(ValueError, match="training sequence"):
         SyntheticConfig(num_sequences=3, val_sequences=1, test_sequences=2)
-    with pytest.raises(ValueError, match="kind"):
-        SurfaceConfig(kind="sphere")
+    with pytest.raises(ValueError, match="scenes"):
+        SyntheticConfig(scenes=("sphere",))
     with pytest.raises(ValueError, match="amplitude_mm"):
         SurfaceConfig(distance_mm=20.0, amplitude_mm=10.0)
-    config = SyntheticConfig(surface=SurfaceConfig(kind="tube"))
+    config = SyntheticConfig(scenes=("tube", "across"), surface=SurfaceConfig(fold_depth=0.2))
     assert SyntheticConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="unknown SyntheticConfig keys"):
         SyntheticConfig.from_dict({"frames": 3})

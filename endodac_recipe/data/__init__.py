@@ -47,6 +47,8 @@ from .scared import (
 )
 from .scared_raw import PrepareReport, prepare_scared
 from .synthetic import (
+    SYNTHETIC_DOMAINS,
+    SCENE_STYLES,
     GenerationReport,
     LightConfig,
     RenderedFrame,
@@ -58,6 +60,8 @@ from .synthetic import (
     default_synthetic_root,
     ensure_synthetic_dataset,
     generate_synthetic_dataset,
+    synthetic_cache_root,
+    synthetic_domain,
 )
 from .video import decode_video_frames
 
@@ -66,11 +70,13 @@ __all__ = [
     "C3VD_DEPTH_CAP_MM",
     "C3VD_DEPTH_SCALE_MM",
     "DEPTH_EVAL_KINDS",
+    "SYNTHETIC_DOMAINS",
     "HAMLYN_CROP_BOX",
     "HAMLYN_DEPTH_CAP_MM",
     "POSE_EVAL_KINDS",
     "SCARED_DEPTH_CAP_MM",
     "SCARED_NORMALIZED_K",
+    "SCENE_STYLES",
     "TRAIN_KINDS",
     "AugmentConfig",
     "AugmentDraw",
@@ -119,4 +125,6 @@ __all__ = [
     "read_camera_pose",
     "read_split_file",
     "relative_pose",
+    "synthetic_cache_root",
+    "synthetic_domain",
 ]

@@ -1,0 +1,85 @@
+"""Synthetic endoscopic video with exact ground truth, written in the AF-SfMLearner SCARED layout.
+
+A pinhole camera (default: the SCARED normalised K, fx 0.82 W, fy 1.02 H, cx 0.5 W, cy 0.5 H) moves
+smoothly through a tissue-like scene and each pixel's ray is cast exactly against it (``surfaces``):
+the ray of pixel (u, v) (pixel centres at integer coordinates, as the reference's back-projection) is
+p(t) = o + t R K^-1 [u, v, 1]^T, so the root t of the surface equation *is* the depth (mm).
+
+Scene styles (``SyntheticConfig.scenes``, cycled over the sequences of every split):
+
+* ``heightfield``: a wall z = D + h(x, y) facing the camera, h a sum of random sinusoids (the flat
+  wall of earlier versions; one depth across the frame within about 1.2x);
+* ``oblique``: the same wall, closer and seen up to 40 degrees from its normal (gentler bumps, so a
+  grazing ray still meets it once): near tissue on one side of the frame, far on the other;
+* ``tube``: the inside of a lumen along the z axis, radius R (1 + sum of sinusoids), closed by a
+  height-field end wall, seen along the axis: the wall close around the border, the far end dark;
+* ``folds``: the lumen with ring folds (haustra) that occlude the wall behind them;
+* ``across``: the lumen seen across, the camera turned 50-75 degrees towards the wall and moved off
+  the axis: near wall on one side, the lumen receding on the other.
+
+The default mix is ``tube, folds, across, oblique``: a constant, median-scaled depth scores Abs Rel
+about 0.2 on its test split (the flat wall: 0.03). Appearance (``shading``): a solid procedural
+tissue texture, a point light at the scope with inverse-square falloff (optionally offset, with a cone
+fall-off), Lambertian plus Blinn-Phong highlights, vignetting around the principal point, gamma and
+Gaussian noise.
+
+Domains (:func:`synthetic_domain`, ``prepare synthetic --domain``):
+
+* ``default``: the default set above;
+* ``source``: the stand-in for a depth foundation model's pretraining data: all five styles,
+  texture and light drawn per sequence, one camera (SCARED's K);
+* ``target``: a new endoscope: fx 0.64, fy 0.80, cx 0.545, cy 0.465, strong vignetting, a light off
+  the lens axis with a cone fall-off, stronger highlights, other tissue colours and vessels, more
+  sensor noise, a narrower lumen with deeper folds; the four endoscopic styles.
+
+Everything is drawn from ``SyntheticConfig.seed`` (and its ``domain`` name): the same config gives
+the same files. Poses: "camera-pose" maps world to camera with the world = the sequence's first
+camera (as SCARED's keyframe camera), so P_0 = I and T_k = P_{k+1} P_k^-1 maps camera-k points into
+camera k+1. Data sets are cached per config (:func:`synthetic_cache_root`).
+"""
+
+from __future__ import annotations
+
+from .configs import (
+    DEFAULT_SCENES,
+    SCENE_STYLES,
+    LightConfig,
+    SurfaceConfig,
+    SyntheticConfig,
+    TextureConfig,
+    TrajectoryConfig,
+)
+from .dataset import (
+    MARKER,
+    GenerationReport,
+    default_synthetic_root,
+    ensure_synthetic_dataset,
+    generate_synthetic_dataset,
+    scene_seed,
+    sequence_layout,
+    synthetic_cache_root,
+)
+from .domains import SYNTHETIC_DOMAINS, synthetic_domain
+from .scene import RenderedFrame, SyntheticScene
+
+__all__ = [
+    "DEFAULT_SCENES",
+    "MARKER",
+    "SCENE_STYLES",
+    "SYNTHETIC_DOMAINS",
+    "GenerationReport",
+    "LightConfig",
+    "RenderedFrame",
+    "SurfaceConfig",
+    "SyntheticConfig",
+    "SyntheticScene",
+    "TextureConfig",
+    "TrajectoryConfig",
+    "default_synthetic_root",
+    "ensure_synthetic_dataset",
+    "generate_synthetic_dataset",
+    "scene_seed",
+    "sequence_layout",
+    "synthetic_cache_root",
+    "synthetic_domain",
+]
