@@ -9,16 +9,19 @@ Scene styles (``SyntheticConfig.scenes``, cycled over the sequences of every spl
 
 * ``heightfield``: a wall z = D + h(x, y) facing the camera, h a sum of random sinusoids (the flat
   wall of earlier versions; one depth across the frame within about 1.2x);
-* ``oblique``: the same wall, closer and seen up to 40 degrees from its normal (gentler bumps, so a
-  grazing ray still meets it once): near tissue on one side of the frame, far on the other;
+* ``oblique``: the same wall, closer and seen up to 50 degrees from its normal (as far as the field
+  of view allows; gentler bumps, so a grazing ray still meets it once): near tissue on one side of
+  the frame, far on the other;
 * ``tube``: the inside of a lumen along the z axis, radius R (1 + sum of sinusoids), closed by a
   height-field end wall, seen along the axis: the wall close around the border, the far end dark;
 * ``folds``: the lumen with ring folds (haustra) that occlude the wall behind them;
-* ``across``: the lumen seen across, the camera turned 50-75 degrees towards the wall and moved off
-  the axis: near wall on one side, the lumen receding on the other.
+* ``across``: the lumen seen across, the camera turned 45-70 degrees towards the wall and moved
+  towards it: near wall on one side, the lumen receding on the other.
 
 The default mix is ``tube, folds, across, oblique``: a constant, median-scaled depth scores Abs Rel
-about 0.2 on its test split (the flat wall: 0.03). Appearance (``shading``): a solid procedural
+0.22, delta<1.25 0.62 on its test split (the flat wall: 0.04, 1.00). Lumen hits are first hits: a
+march whose steps are bounded by the wall function's Lipschitz bound along the ray cannot step
+over a fold, then Newton on the bracket. Appearance (``shading``): a solid procedural
 tissue texture, a point light at the scope with inverse-square falloff (optionally offset, with a cone
 fall-off), Lambertian plus Blinn-Phong highlights, vignetting around the principal point, gamma and
 Gaussian noise.

@@ -87,7 +87,8 @@ class SyntheticScene:
         self.wall = HeightField(rng, sc, self.surface_distance_mm, max_slope=slope, buffers=self._buffer)
         self.tube = None if wall_style else Tube(rng, sc, self.wall, folds=self.style == "folds", buffers=self._buffer)
         texture, light = vary_appearance(config.texture, config.light, _sub_rng(seed, 1), config.appearance_variation)
-        self.light = light
+        #: this scene's own texture and light (drawn around the config's with ``appearance_variation``).
+        self.texture, self.light = texture, light
         self._texture = Texture(texture, rng, self._buffer)
         typical = self.surface_distance_mm if wall_style else 1.5 * sc.tube_radius_mm
         self._light_reference = light.reference_distance_mm or typical

@@ -10,6 +10,7 @@ camera side; all float32 torch tensors.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -175,6 +176,10 @@ class HeightField:
         return t, normal
 
 
+_MIN_STEP_MM = 0.05
+_MAX_MARCH = 2000
+
+
 class Tube:
     """The inside of a tube along z: radius r(z, theta) = R (1 + sum b cos(kappa z + m theta + psi)
     - F w(theta) g(z)), closed by an end wall (a :class:`HeightField`) at z = ``end.plane_z``.
@@ -216,9 +221,11 @@ class Tube:
         #: radii (mm) between which the wall lies.
         self.r_min = self.radius * (1 - sc.tube_bump - self.fold_depth)
         self.r_max = self.radius * (1 + sc.tube_bump)
-        # First-hit march: samples at most this far apart along z, so a ray crossing the folds' radial
-        # range does not step over a ridge (about a quarter of the spacing wide at half height).
-        self._march_dz = 0.08 * spacing if folds else float("inf")
+        # Bounds on |dr/dz| and |dr/dtheta| (mm, mm/rad): d(base^4)/dz = -2 k base^3 sin(phase), and
+        # base^3 |sin| = ((1 + c) / 2)^3 sqrt(1 - c^2) peaks at c = 3/4 (about 0.443).
+        fold_slope = 2 * self._fold_k * (1.75**3 / 8 * math.sqrt(1 - 0.75**2)) * 1.001
+        self._r_z_bound = self.radius * float(np.sum(b * np.abs(kappa)) + fold_slope * self.fold_depth)
+        self._r_theta_bound = self.radius * float(np.sum(b * m_theta) + 0.25 * self.fold_depth)
 
     def _radius(self, z: torch.Tensor, theta: torch.Tensor, derivatives: bool):
         m, n = self._freq.shape[0], z.shape[0]
@@ -241,16 +248,16 @@ class Tube:
                 r_theta = r_theta + (0.25 * amp) * torch.sin(theta - self._fold_theta0) * (base3 * base)
         return r, r_z, r_theta
 
-    def wall(self, p: torch.Tensor, d: torch.Tensor | None = None):
-        """F = rho - r at points p (3, N) (< 0 inside); with a direction d (3, N) the tuple
-        (F, dF/dt, (rho, dr/dz, dr/dtheta))."""
+    def wall(self, p: torch.Tensor, d: torch.Tensor | None = None, radial: bool = False):
+        """F = rho - r at points p (3, N) (< 0 inside); ``radial``: (F, rho); with a direction d (3, N)
+        the tuple (F, dF/dt, (rho, dr/dz, dr/dtheta))."""
         x, y, z = p[0], p[1], p[2]
         rho = torch.sqrt(x * x + y * y).clamp_min(1e-6)
         theta = torch.atan2(y, x)
         r, r_z, r_theta = self._radius(z, theta, derivatives=d is not None)
         f = rho - r
         if d is None:
-            return f
+            return (f, rho) if radial else f
         drho = (x * d[0] + y * d[1]) / rho
         dtheta = (x * d[1] - y * d[0]) / (rho * rho)
         df = drho - r_z * d[2] - r_theta * dtheta
@@ -259,43 +266,49 @@ class Tube:
     def _march(
         self, origin: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, end: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """First sign change of F on [lo, end] per ray (F(lo) < 0).
+        """First sign change of F on [lo, end] per ray (F(lo) < 0, rho >= r_min on the whole range).
 
-        At least 8 equal steps, more where the ray's z range needs them (folds); rays leave the march
-        once they find a sign change, so a ray costs only the steps up to its hit.
+        Steps of max(-F / L, 0.05 mm), L a bound on |dF/dt| along the step (|drho/dt| <= |d_xy|,
+        |dtheta/dt| <= |d_xy| / rho, and the bounds on |dr/dz|, |dr/dtheta| from the amplitudes), so no
+        crossing is stepped over (short of a graze that dips less than 0.025 L mm into the wall); rays
+        leave the march once they cross.
 
         Returns:
-            found (N,) bool, the bracket's ends (N,) and a start inside it (regula falsi where both
-            ends' values are known, else the midpoint).
+            found (N,) bool, the bracket's ends (N,) and a start inside it (regula falsi).
         """
-        span = end - lo
-        n_steps = torch.clamp(torch.ceil(span * d[2].abs() / self._march_dz), min=8, max=64)
-        step = span / n_steps
         found = torch.zeros_like(lo, dtype=torch.bool)
         b_lo, b_hi, start = lo.clone(), end.clone(), 0.5 * (lo + end)
         active = torch.arange(lo.shape[0])
-        lo_a, step_a, end_a, d_a, n_a = lo, step, end, d, n_steps
-        f_prev = torch.full_like(lo, float("nan"))
-        j = 0
-        while active.numel():
-            j += 1
-            tj = torch.minimum(lo_a + step_a * j, end_a)
-            f = self.wall(origin + tj * d_a)
-            hit = f >= 0
+        d_xy = torch.sqrt(d[0] ** 2 + d[1] ** 2)
+        z_term = d[2].abs() * self._r_z_bound
+        t_a, end_a, d_a, dxy_a, z_a = lo, end, d, d_xy, z_term
+        f_a, rho_a = self.wall(origin + t_a * d_a, radial=True)
+        for _ in range(_MAX_MARCH):
+            if active.numel() == 0:
+                break
+            # rho only grows past t_lo (the line's distance to the axis is convex), so the current rho
+            # bounds |dtheta/dt| <= |d_xy| / rho for the whole step.
+            lip = dxy_a * (1 + self._r_theta_bound / rho_a) + z_a
+            t_next = torch.minimum(t_a + torch.clamp_min(-f_a / lip, _MIN_STEP_MM), end_a)
+            f_next, rho_next = self.wall(origin + t_next * d_a, radial=True)
+            hit = f_next >= 0
             sel = hit.nonzero().squeeze(1)
             if sel.numel():
                 rows = active.index_select(0, sel)
-                t1, f1, f0 = tj.index_select(0, sel), f.index_select(0, sel), f_prev.index_select(0, sel)
-                t0 = t1 - step_a.index_select(0, sel)
+                t0, t1 = t_a.index_select(0, sel), t_next.index_select(0, sel)
+                f0, f1 = f_a.index_select(0, sel), f_next.index_select(0, sel)
                 b_lo.index_copy_(0, rows, t0)
                 b_hi.index_copy_(0, rows, t1)
-                guess = t0 + (t1 - t0) * (-f0 / (f1 - f0))
-                start.index_copy_(0, rows, torch.where(torch.isfinite(guess), guess, 0.5 * (t0 + t1)))
+                start.index_copy_(0, rows, t0 + (t1 - t0) * (-f0 / (f1 - f0).clamp_min(1e-12)))
                 found.index_fill_(0, rows, True)
-            keep = ((~hit) & (n_a > j)).nonzero().squeeze(1)
+            keep = ((~hit) & (t_next < end_a)).nonzero().squeeze(1)
             active = active.index_select(0, keep)
-            lo_a, step_a, end_a, n_a, f_prev = (x.index_select(0, keep) for x in (lo_a, step_a, end_a, n_a, f))
+            t_a, end_a, dxy_a, z_a, f_a, rho_a = (
+                x.index_select(0, keep) for x in (t_next, end_a, dxy_a, z_a, f_next, rho_next)
+            )
             d_a = d_a.index_select(1, keep)
+        else:
+            raise RuntimeError("the first-hit march did not finish; report this config.")
         return found, b_lo, b_hi, start
 
     def cast(self, origin: torch.Tensor, dirs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
