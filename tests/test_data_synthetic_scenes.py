@@ -155,14 +155,14 @@ def test_domains_differ_as_a_new_endoscope() -> None:
 
 
 def test_target_domain_data_set_round_trips_its_intrinsics_and_is_not_constant(tmp_path: Path) -> None:
-    config = synthetic_domain("target", num_frames=120, width=64, height=52, seed=3)
+    config = synthetic_domain("target", num_frames=80, width=48, height=40, seed=3)
     generate_synthetic_dataset(tmp_path / "target", config, workers=0)
-    depth = build_depth_eval_dataset("synthetic", tmp_path / "target", height=52, width=64, split="test")
+    depth = build_depth_eval_dataset("synthetic", tmp_path / "target", height=40, width=48, split="test")
     expected = np.array([[config.fx, 0, config.cx, 0], [0, config.fy, config.cy, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     np.testing.assert_allclose(depth.normalized_K, expected, atol=1e-6)
-    pairs = build_pose_eval_dataset("synthetic", tmp_path / "target", height=52, width=64)
+    pairs = build_pose_eval_dataset("synthetic", tmp_path / "target", height=40, width=48)
     assert len(pairs) > 0 and torch.isfinite(pairs[0].pose_gt).all()
-    floor = _constant_floor(tmp_path / "target", 52, 64)
+    floor = _constant_floor(tmp_path / "target", 40, 48)
     assert floor["abs_rel"] >= 0.15 and floor["a1"] <= 0.8, floor
 
 
@@ -217,7 +217,7 @@ def test_cache_folder_is_keyed_by_every_generator_option(tmp_path: Path, monkeyp
 
 
 def test_training_resolves_the_synthetic_cache_by_frame_count(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import endodac_recipe.training as training
+    from endodac_recipe import training
     from endodac_recipe.config import quickstart_config
 
     monkeypatch.setenv("ENDODAC_DATA_DIR", str(tmp_path))
