@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .configs import SyntheticConfig
+from .configs import SCENE_STYLES, SyntheticConfig
 from .shading import EXP_FLOOR, Texture, vary_appearance
 from .surfaces import Buffers, HeightField, Tube, dot, normalise
 
@@ -74,8 +74,8 @@ class SyntheticScene:
         self.config = config
         self.num_frames = int(num_frames)
         self.style = style or config.scenes[0]
-        if self.style not in ("heightfield", "oblique", "tube", "folds", "across"):
-            raise ValueError(f"unknown scene style {self.style!r}; choose one of SCENE_STYLES.")
+        if self.style not in SCENE_STYLES:
+            raise ValueError(f"unknown scene style {self.style!r}; choose one of {', '.join(SCENE_STYLES)}.")
         self._buffer = Buffers()
         rng = np.random.default_rng(seed)
         sc = config.surface
