@@ -10,11 +10,7 @@ from endodac_recipe.data import ensure_synthetic_dataset
 from endodac_recipe.data.synthetic import SyntheticConfig
 
 #: Small synthetic endoscopy: 4 sequences (2 train, 2 test = pose sequences 1 and 2) at 160×128.
-#: The flat wall: the training tests' 100-step learning thresholds were set on it (on the lumen mix,
-#: fy moved 10.5 -> 10.7 px from the truth in 100 steps while fx improved 34 -> 1.5 px).
-TINY_SYNTHETIC = dict(
-    width=160, height=128, num_frames=64, num_sequences=4, val_sequences=0, test_sequences=2, scenes=("heightfield",)
-)
+TINY_SYNTHETIC = dict(width=160, height=128, num_frames=64, num_sequences=4, val_sequences=0, test_sequences=2)
 
 
 def tiny_synthetic(root: Path) -> Path:
