@@ -10,7 +10,14 @@ from __future__ import annotations
 
 from .backbone import ViTBackbone, find_vit_backbone, require_vit_backbone
 from .config import PHASES, DVLoraConfig, DVLoraPeftType, default_conv_neck_layers
-from .convneck import ConvNeck, ConvNeckLayer, ConvNeckResidual, add_neck_residuals, attach_conv_necks
+from .convneck import (
+    ConvNeck,
+    ConvNeckLayer,
+    ConvNeckResidual,
+    add_neck_residuals,
+    attach_conv_necks,
+)
+from .files import check_safetensors_file
 from .layer import DVLoraLayer, DVLoraTunerLayer, Linear
 from .model import DVLoraModel
 from .phase import PhaseScheduler, check_optimizer, get_phase, set_phase
@@ -40,6 +47,7 @@ __all__ = [
     "add_neck_residuals",
     "attach_conv_necks",
     "check_optimizer",
+    "check_safetensors_file",
     "default_conv_neck_layers",
     "find_vit_backbone",
     "get_phase",

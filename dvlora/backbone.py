@@ -4,10 +4,15 @@ One small, explicit function per family, tried in order:
 
 * timm ``VisionTransformer`` (DINOv2 variants and register tokens included): ``blocks``,
   ``num_prefix_tokens``, ``patch_embed.proj``;
+* timm ``Eva`` (DINOv3 with its register tokens, EVA-02, the RoPE ViTs ``vit_*_rope_*``): the same
+  attributes as ``VisionTransformer``; the rotary embedding is passed to each block and never
+  touches the token sequence;
 * the facebookresearch DINOv2 layout (``DinoVisionTransformer`` as vendored by Depth Anything):
   ``blocks`` (plain or chunked), ``1 + num_register_tokens`` prefix tokens, ``patch_embed.proj``;
 * transformers ``Dinov2Model`` / ``Dinov2Backbone`` / ``Dinov2WithRegisters*``: ``encoder.layer``,
-  ``1 + config.num_register_tokens`` prefix tokens, ``embeddings.patch_embeddings.projection``.
+  ``1 + config.num_register_tokens`` prefix tokens, ``embeddings.patch_embeddings.projection``;
+* transformers ``DINOv3ViTModel`` / ``DINOv3ViTBackbone``: ``model.layer``, ``1 + config.num_register_tokens``
+  prefix tokens, ``embeddings.patch_embeddings`` (a bare ``nn.Conv2d``).
 
 The backbone may sit anywhere inside the model (e.g. ``DepthNet.backbone``); the first match in
 ``named_modules`` order wins.
@@ -15,12 +20,13 @@ The backbone may sit anywhere inside the model (e.g. ``DepthNet.backbone``); the
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Literal, Optional
+from typing import Literal
 
 from torch import nn
 
-Family = Literal["timm", "dinov2", "hf"]
+Family = Literal["timm", "timm_eva", "dinov2", "hf", "hf_dinov3"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,9 @@ class ViTBackbone:
         embed_dim: token width D.
         block_container: the name of the module holding the blocks ("blocks" or "layer"), which PEFT's
             ``layers_pattern`` uses to read block indices from module names.
+        patch_size: (height, width) of a patch in pixels.
+        image_check: the module that receives the images and refuses a size that is not a multiple of
+            the patch size (timm's and DINOv2's ``patch_embed``), or None where the backbone crops instead.
     """
 
     family: Family
@@ -50,13 +59,19 @@ class ViTBackbone:
     patch_conv: nn.Conv2d
     embed_dim: int
     block_container: str
+    patch_size: tuple[int, int] = (1, 1)
+    image_check: nn.Module | None = None
 
     @property
     def num_blocks(self) -> int:
         return len(self.blocks)
 
     def mlp_linear_names(self) -> list[str]:
-        """Paths of the ``nn.Linear`` layers of every block's MLP (fc1 and fc2 for standard ViTs)."""
+        """Paths of the ``nn.Linear`` layers of every block's MLP.
+
+        fc1 and fc2 for standard ViTs; fc1_g, fc1_x and fc2 for timm's SwiGLU (EVA-02, the larger
+        DINOv3); up_proj and down_proj (and gate_proj when gated) for transformers' DINOv3.
+        """
         names: list[str] = []
         for block_path, block in zip(self.block_paths, self.blocks):
             mlp = getattr(block, "mlp", None)
@@ -79,19 +94,23 @@ def _unwrap(module: nn.Module) -> nn.Module:
     return module
 
 
-def _as_timm(path: str, module: nn.Module) -> Optional[ViTBackbone]:
-    try:
-        from timm.models.vision_transformer import VisionTransformer
-    except ImportError:  # timm is a dependency, but discovery must not need it for other families
-        return None
-    if not isinstance(module, VisionTransformer):
-        return None
+def _pair(value: object) -> tuple[int, int]:
+    if isinstance(value, (tuple, list)):
+        return int(value[0]), int(value[-1])
+    return int(value), int(value)  # type: ignore[call-overload]
+
+
+def _timm_layout(path: str, module: nn.Module, family: Family) -> ViTBackbone | None:
     blocks = tuple(module.blocks)
     conv = _unwrap(module.patch_embed.proj)
     if not isinstance(conv, nn.Conv2d):
         return None
+    # timm's PatchEmbed asserts a multiple of the patch size only when it neither pads (dynamic_img_pad) nor
+    # insists on its one img_size (strict_img_size, which it checks itself and then floors).
+    embed = module.patch_embed
+    checks = not getattr(embed, "dynamic_img_pad", False) and not getattr(embed, "strict_img_size", False)
     return ViTBackbone(
-        family="timm",
+        family=family,
         path=path,
         module=module,
         block_paths=tuple(_join(path, f"blocks.{i}") for i in range(len(blocks))),
@@ -100,10 +119,32 @@ def _as_timm(path: str, module: nn.Module) -> Optional[ViTBackbone]:
         patch_conv=conv,
         embed_dim=int(module.embed_dim),
         block_container="blocks",
+        patch_size=_pair(module.patch_embed.patch_size),
+        image_check=embed if checks else None,
     )
 
 
-def _as_dinov2(path: str, module: nn.Module) -> Optional[ViTBackbone]:
+def _as_timm(path: str, module: nn.Module) -> ViTBackbone | None:
+    try:
+        from timm.models.vision_transformer import VisionTransformer
+    except ImportError:  # timm is a dependency, but discovery must not need it for other families
+        return None
+    if not isinstance(module, VisionTransformer):
+        return None
+    return _timm_layout(path, module, "timm")
+
+
+def _as_timm_eva(path: str, module: nn.Module) -> ViTBackbone | None:
+    try:
+        from timm.models.eva import Eva
+    except ImportError:
+        return None
+    if not isinstance(module, Eva):
+        return None
+    return _timm_layout(path, module, "timm_eva")
+
+
+def _as_dinov2(path: str, module: nn.Module) -> ViTBackbone | None:
     required = ("blocks", "patch_embed", "cls_token", "num_register_tokens", "patch_size", "embed_dim")
     if not all(hasattr(module, name) for name in required):
         return None
@@ -131,13 +172,15 @@ def _as_dinov2(path: str, module: nn.Module) -> Optional[ViTBackbone]:
         patch_conv=conv,
         embed_dim=int(module.embed_dim),
         block_container="blocks",
+        patch_size=_pair(module.patch_size),
+        image_check=module.patch_embed,
     )
 
 
 _HF_CLASS_NAMES = ("Dinov2Model", "Dinov2Backbone", "Dinov2WithRegistersModel", "Dinov2WithRegistersBackbone")
 
 
-def _as_hf(path: str, module: nn.Module) -> Optional[ViTBackbone]:
+def _as_hf(path: str, module: nn.Module) -> ViTBackbone | None:
     if type(module).__name__ not in _HF_CLASS_NAMES:
         return None
     config = module.config
@@ -153,13 +196,45 @@ def _as_hf(path: str, module: nn.Module) -> Optional[ViTBackbone]:
         patch_conv=conv,
         embed_dim=int(config.hidden_size),
         block_container="layer",
+        patch_size=_pair(config.patch_size),
     )
 
 
-_FAMILIES: tuple[Callable[[str, nn.Module], Optional[ViTBackbone]], ...] = (_as_timm, _as_hf, _as_dinov2)
+_HF_DINOV3_CLASS_NAMES = ("DINOv3ViTModel", "DINOv3ViTBackbone")
 
 
-def find_vit_backbone(model: nn.Module) -> Optional[ViTBackbone]:
+def _as_hf_dinov3(path: str, module: nn.Module) -> ViTBackbone | None:
+    if type(module).__name__ not in _HF_DINOV3_CLASS_NAMES:
+        return None
+    config = module.config
+    conv = _unwrap(module.embeddings.patch_embeddings)
+    if not isinstance(conv, nn.Conv2d):
+        return None
+    layers = tuple(module.model.layer)
+    return ViTBackbone(
+        family="hf_dinov3",
+        path=path,
+        module=module,
+        block_paths=tuple(_join(path, f"model.layer.{i}") for i in range(len(layers))),
+        blocks=layers,
+        num_prefix_tokens=1 + int(getattr(config, "num_register_tokens", 0) or 0),
+        patch_conv=conv,
+        embed_dim=int(config.hidden_size),
+        block_container="layer",
+        patch_size=_pair(config.patch_size),
+    )
+
+
+_FAMILIES: tuple[Callable[[str, nn.Module], ViTBackbone | None], ...] = (
+    _as_timm,
+    _as_timm_eva,
+    _as_hf,
+    _as_hf_dinov3,
+    _as_dinov2,
+)
+
+
+def find_vit_backbone(model: nn.Module) -> ViTBackbone | None:
     """Return the first plain ViT found in ``model`` (the model itself included), or None."""
     for path, module in model.named_modules():
         for family in _FAMILIES:
@@ -178,8 +253,8 @@ def require_vit_backbone(model: nn.Module, purpose: str) -> ViTBackbone:
     found = find_vit_backbone(model)
     if found is None:
         raise ValueError(
-            f"{purpose} needs a plain ViT token sequence (a timm VisionTransformer, a facebookresearch DINOv2 model "
-            f"or a transformers Dinov2Model), but none was found in {type(model).__name__}. Models without a "
+            f"{purpose} needs a plain ViT token sequence (a timm VisionTransformer or Eva, a facebookresearch DINOv2 "
+            f"model, a transformers Dinov2Model or DINOv3ViTModel), but none was found in {type(model).__name__}. Models without a "
             "token grid (CNNs, Swin, ...) cannot take ConvNeck blocks: set DVLoraConfig(conv_neck_layers=[]) to turn "
             "ConvNeck off, and name the linear layers to adapt with target_modules=[...]."
         )

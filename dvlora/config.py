@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import enum
+import math
+import os
 from dataclasses import dataclass, field
-from typing import Literal, Optional, Union
+from typing import Any, Literal
 
 from peft.config import PeftConfig
+
+from .files import check_safetensors_file
 
 
 class DVLoraPeftType(str, enum.Enum):
@@ -38,12 +42,29 @@ def default_conv_neck_layers(num_blocks: int, count: int = 4) -> list[int]:
 
 @dataclass
 class DVLoraConfig(PeftConfig):
-    """Configuration of a DV-LoRA adapter (EndoDAC, MICCAI 2024, eq. 2) with optional ConvNeck blocks.
+    r"""Configuration of a DV-LoRA adapter (EndoDAC, MICCAI 2024, eq. 2) with optional ConvNeck blocks.
 
     Every adapted ``nn.Linear`` computes ``y = W x + b + (lora_alpha / r) · Λv B Λu A · dropout(x)``
     with ``A ∈ R^{r×in}``, ``B ∈ R^{out×r}``, ``u ∈ R^r``, ``v ∈ R^out``. ConvNeck blocks (paper Fig. 2b)
     add a zero-initialised residual bottleneck conv block on the patch-token grid after the chosen
     transformer blocks.
+
+    Where ConvNeck goes (``conv_neck_layers``):
+
+    * ``None`` (the default) on a model holding a ViT (see :func:`dvlora.find_vit_backbone`): the four
+      blocks of the paper (after the 3rd, 6th, 9th and 12th of 12), spaced evenly for other depths.
+    * ``None`` on a model without a ViT, with ``target_modules`` given: no ConvNeck (a ``UserWarning``
+      says so); the named linears are adapted, as any PEFT method would.
+    * ``[]``: no ConvNeck on any model. An explicit list on a model without a ViT is an error.
+
+    ``get_peft_model`` never changes the config object it is given: the model-dependent defaults
+    (``target_modules``, ``conv_neck_layers``) are resolved on a copy, which is what
+    ``model.peft_config[name]`` holds and ``adapter_config.json`` records.
+
+    ``rank_pattern`` and ``alpha_pattern`` work as in PEFT's ``LoraConfig``: a key matches a module
+    whose name ends in it (``"blocks.3.mlp.fc1"``, or a regex such as ``r"blocks\.\d+\.mlp\.fc2"``);
+    a layer without a matching key uses ``r`` and ``lora_alpha``. As in PEFT, a layer whose rank
+    comes from ``rank_pattern`` keeps ``lora_alpha`` as its numerator (scaling ``lora_alpha / r_layer``).
 
     Training has two phases (see :class:`dvlora.PhaseScheduler`): during the first ``warmup_steps``
     optimiser steps only A and B train; afterwards A and B freeze and only u and v train. ConvNeck
@@ -52,14 +73,14 @@ class DVLoraConfig(PeftConfig):
     """
 
     r: int = field(default=4, metadata={"help": "Rank of the low-rank factors A (r×in) and B (out×r). Must be > 0."})
-    lora_alpha: Optional[float] = field(
+    lora_alpha: float | None = field(
         default=None,
         metadata={"help": "Scaling numerator: the update is multiplied by lora_alpha / r. Default: r (scaling 1)."},
     )
     lora_dropout: float = field(
         default=0.0, metadata={"help": "Dropout probability applied to the adapter input only, in [0, 1)."}
     )
-    target_modules: Optional[Union[list[str], str]] = field(
+    target_modules: list[str] | str | None = field(
         default=None,
         metadata={
             "help": (
@@ -69,7 +90,7 @@ class DVLoraConfig(PeftConfig):
             )
         },
     )
-    exclude_modules: Optional[Union[list[str], str]] = field(
+    exclude_modules: list[str] | str | None = field(
         default=None, metadata={"help": "Module names or a regex of modules never to adapt."}
     )
     warmup_steps: int = field(
@@ -81,10 +102,10 @@ class DVLoraConfig(PeftConfig):
             )
         },
     )
-    layers_to_transform: Optional[Union[list[int], int]] = field(
+    layers_to_transform: list[int] | int | None = field(
         default=None, metadata={"help": "Only adapt linear layers of these transformer block indices (0-based)."}
     )
-    layers_pattern: Optional[Union[list[str], str]] = field(
+    layers_pattern: list[str] | str | None = field(
         default=None,
         metadata={
             "help": (
@@ -93,7 +114,7 @@ class DVLoraConfig(PeftConfig):
             )
         },
     )
-    modules_to_save: Optional[list[str]] = field(
+    modules_to_save: list[str] | None = field(
         default=None,
         metadata={"help": "Modules (besides the adapter) that are trained in both phases and saved with the adapter."},
     )
@@ -110,7 +131,7 @@ class DVLoraConfig(PeftConfig):
             )
         },
     )
-    conv_neck_layers: Optional[list[int]] = field(
+    conv_neck_layers: list[int] | None = field(
         default=None,
         metadata={
             "help": (
@@ -126,7 +147,25 @@ class DVLoraConfig(PeftConfig):
     conv_neck_kernel_size: int = field(
         default=3, metadata={"help": "Kernel size of the ConvNeck middle convolution (odd, >= 1)."}
     )
-    target_parameters: Optional[list[str]] = field(
+    rank_pattern: dict[str, int] = field(
+        default_factory=dict,
+        metadata={
+            "help": (
+                "Per-layer ranks, as PEFT's LoraConfig.rank_pattern: {module name or regex: rank}; a key matches a "
+                "module whose name ends in it. Layers without a match use r."
+            )
+        },
+    )
+    alpha_pattern: dict[str, float] = field(
+        default_factory=dict,
+        metadata={
+            "help": (
+                "Per-layer lora_alpha, as PEFT's LoraConfig.alpha_pattern: {module name or regex: alpha}. Layers "
+                "without a match use lora_alpha."
+            )
+        },
+    )
+    target_parameters: list[str] | None = field(
         default=None, metadata={"help": "Not supported by DV-LoRA (it adapts nn.Linear modules); must be None."}
     )
 
@@ -137,8 +176,14 @@ class DVLoraConfig(PeftConfig):
             raise ValueError(f"DVLoraConfig: r must be a positive integer, got {self.r!r}.")
         if self.lora_alpha is None:
             self.lora_alpha = self.r
-        if not isinstance(self.lora_alpha, (int, float)) or self.lora_alpha <= 0:
-            raise ValueError(f"DVLoraConfig: lora_alpha must be a positive number, got {self.lora_alpha!r}.")
+        _check_alpha("lora_alpha", self.lora_alpha)
+        for key, rank in dict(self.rank_pattern or {}).items():
+            if isinstance(rank, bool) or not isinstance(rank, int) or rank <= 0:
+                raise ValueError(f"DVLoraConfig: rank_pattern[{key!r}] must be a positive integer, got {rank!r}.")
+        for key, alpha in dict(self.alpha_pattern or {}).items():
+            _check_alpha(f"alpha_pattern[{key!r}]", alpha)
+        self.rank_pattern = dict(self.rank_pattern or {})
+        self.alpha_pattern = dict(self.alpha_pattern or {})
         if not 0.0 <= float(self.lora_dropout) < 1.0:
             raise ValueError(f"DVLoraConfig: lora_dropout must be in [0, 1), got {self.lora_dropout!r}.")
         if isinstance(self.warmup_steps, bool) or not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
@@ -181,3 +226,27 @@ class DVLoraConfig(PeftConfig):
     def scaling(self) -> float:
         """The factor ``lora_alpha / r`` that multiplies the low-rank update."""
         return float(self.lora_alpha) / self.r
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path: str, subfolder: str | None = None, **kwargs: Any):
+        """Read ``adapter_config.json``; if the folder also holds ``adapter_model.safetensors``, check that file.
+
+        ``PeftModel.from_pretrained`` and ``load_adapter`` read the config through this method before they
+        load the weights, and PEFT gives no other hook there: a truncated or corrupt weights file is
+        refused here with its path (see :func:`dvlora.check_safetensors_file`), not later by PEFT's loader
+        with a message that names no file.
+        """
+        config = super().from_pretrained(pretrained_model_name_or_path, subfolder=subfolder, **kwargs)
+        folder = os.path.join(str(pretrained_model_name_or_path), subfolder or "")
+        weights = os.path.join(folder, "adapter_model.safetensors")
+        if os.path.isfile(weights):
+            check_safetensors_file(weights)
+        return config
+
+
+def _check_alpha(what: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+        raise ValueError(
+            f"DVLoraConfig: {what} must be a finite positive number, got {value!r} (a NaN or infinite alpha makes "
+            "every adapted output non-finite). Leave lora_alpha unset for alpha = r (scaling 1)."
+        )

@@ -19,7 +19,8 @@ from a second adapter.
 from __future__ import annotations
 
 import functools
-from typing import Any, Iterable, Optional
+from collections.abc import Iterable
+from typing import Any
 
 import torch
 from timm.layers import LayerNorm2d
@@ -84,7 +85,7 @@ class TokenGrid:
     """The (rows, cols) patch grid of the last image that entered a backbone's patch embedding."""
 
     def __init__(self) -> None:
-        self.hw: Optional[tuple[int, int]] = None
+        self.hw: tuple[int, int] | None = None
 
 
 def _record_grid(grid: TokenGrid, module: nn.Module, args: Any, output: torch.Tensor) -> None:
@@ -112,8 +113,38 @@ def remove_grid_tracker(patch_conv: nn.Module) -> None:
     delattr(patch_conv, _GRID_ATTR)
 
 
+def _check_image_size(patch_size: tuple[int, int], module: nn.Module, args: Any) -> None:
+    if not args or not isinstance(args[0], torch.Tensor) or args[0].ndim != 4:
+        return
+    height, width = int(args[0].shape[-2]), int(args[0].shape[-1])
+    ph, pw = patch_size
+    if height % ph or width % pw:
+        down, up = f"{height // ph * ph}×{width // pw * pw}", f"{-(-height // ph) * ph}×{-(-width // pw) * pw}"
+        raise ValueError(
+            f"ConvNeck: the image is {height}×{width} pixels, not a multiple of the patch size {ph}×{pw}, so it does "
+            f"not split into whole patches. Resize or crop it to a multiple of {ph}×{pw} (e.g. {down} or {up}), or "
+            "build the timm model with dynamic_img_pad=True so that it pads the image itself."
+        )
+
+
+def ensure_image_size_check(patch_embed: nn.Module, patch_size: tuple[int, int]) -> None:
+    """Make ``patch_embed`` refuse images whose size is not a multiple of ``patch_size`` (idempotent).
+
+    timm's and DINOv2's patch embeddings refuse them with a bare ``AssertionError``; this check runs
+    first and says what to do.
+    """
+    if not any(isinstance(h, functools.partial) and h.func is _check_image_size for h in patch_embed._forward_pre_hooks.values()):
+        patch_embed.register_forward_pre_hook(functools.partial(_check_image_size, tuple(patch_size)))
+
+
+def remove_image_size_check(module: nn.Module) -> None:
+    for key, hook in list(module._forward_pre_hooks.items()):
+        if isinstance(hook, functools.partial) and hook.func is _check_image_size:
+            del module._forward_pre_hooks[key]
+
+
 def add_neck_residuals(
-    tokens: torch.Tensor, necks: Iterable[ConvNeck], grid: Optional[tuple[int, int]], num_prefix_tokens: int
+    tokens: torch.Tensor, necks: Iterable[ConvNeck], grid: tuple[int, int] | None, num_prefix_tokens: int
 ) -> torch.Tensor:
     """Add the ConvNeck residuals of ``necks`` to the patch tokens of ``tokens``.
 
@@ -228,7 +259,7 @@ class ConvNeckLayer(nn.Module, DVLoraTunerLayer):
         self.dvlora_neck[adapter_name] = neck
         self.set_adapter(active_adapters, inference_mode=inference_mode)
 
-    def merge(self, safe_merge: bool = False, adapter_names: Optional[list[str]] = None) -> None:
+    def merge(self, safe_merge: bool = False, adapter_names: list[str] | None = None) -> None:
         """Nothing to merge: a ConvNeck is not a weight delta. It keeps running after a merge."""
 
     def unmerge(self) -> None:
@@ -237,10 +268,27 @@ class ConvNeckLayer(nn.Module, DVLoraTunerLayer):
     def active_necks(self) -> list[ConvNeck]:
         return [self.dvlora_neck[name] for name in self.active_adapters if name in self.dvlora_neck]
 
-    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, adapter_names: list[str] | None = None) -> torch.Tensor:
+        """(B, P + h·w, D) → the same shape; ``adapter_names`` (B names) picks each sample's neck."""
         if self.disable_adapters:
             return tokens
+        if adapter_names is not None:
+            return self._mixed_batch_forward(tokens, adapter_names)
         return add_neck_residuals(tokens, self.active_necks(), self.grid.hw, self.num_prefix_tokens)
+
+    def _mixed_batch_forward(self, tokens: torch.Tensor, adapter_names: list[str]) -> torch.Tensor:
+        if len(adapter_names) != len(tokens):
+            raise ValueError(
+                f"Length of `adapter_names` should be the same as the number of inputs, but got {len(adapter_names)} "
+                f"and {len(tokens)} respectively."
+            )
+        result = tokens.clone()
+        for name in dict.fromkeys(adapter_names):  # first-seen order: deterministic
+            if name == "__base__" or name not in self.dvlora_neck:
+                continue
+            rows = torch.tensor([i for i, item in enumerate(adapter_names) if item == name], device=tokens.device)
+            result[rows] = add_neck_residuals(tokens[rows], [self.dvlora_neck[name]], self.grid.hw, self.num_prefix_tokens)
+        return result
 
     def __repr__(self) -> str:
         return "dvlora." + super().__repr__()
@@ -287,6 +335,8 @@ def attach_conv_necks(model: nn.Module, config: Any, num_adapters: int = 1) -> n
     if layers is None:
         layers = default_conv_neck_layers(backbone.num_blocks)
     grid = ensure_grid_tracker(backbone.patch_conv) if layers else None
+    if layers and backbone.image_check is not None:
+        ensure_image_size_check(backbone.image_check, backbone.patch_size)
     bottleneck = bottleneck_width(backbone.embed_dim, config.conv_neck_ratio)
     reference = backbone.patch_conv.weight
     for index in layers:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from typing import Any, Optional
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -73,7 +73,7 @@ class DVLoraTunerLayer(BaseTunerLayer):
     """
 
 
-def _kaiming_uniform_vector(length: int, device: Optional[torch.device] = None) -> torch.Tensor:
+def _kaiming_uniform_vector(length: int, device: torch.device | None = None) -> torch.Tensor:
     """A vector drawn like the reference's ``kaiming_uniform_(a=sqrt(5))`` on a (length, 1) tensor.
 
     With fan_in = 1 that is U(-1, 1).
@@ -199,7 +199,7 @@ class Linear(nn.Module, DVLoraLayer):
         self._active_adapter = adapter_name
         self.update_layer(adapter_name, r, lora_alpha, lora_dropout=lora_dropout, init_weights=init_weights)
 
-    def merge(self, safe_merge: bool = False, adapter_names: Optional[list[str]] = None) -> None:
+    def merge(self, safe_merge: bool = False, adapter_names: list[str] | None = None) -> None:
         """Add the deltas of ``adapter_names`` (default: the active adapters) into the base weight."""
         adapter_names = check_adapters_to_merge(self, adapter_names)
         if not adapter_names:
@@ -231,10 +231,14 @@ class Linear(nn.Module, DVLoraLayer):
 
     def forward(self, x: torch.Tensor, *args: Any, **kwargs: Any) -> torch.Tensor:
         previous_dtype = x.dtype
+        adapter_names = kwargs.pop("adapter_names", None)
         if self.disable_adapters:
             if self.merged:
                 self.unmerge()
             return self.base_layer(x, *args, **kwargs)
+        if adapter_names is not None:
+            self._check_forward_args(x, adapter_names)
+            return self._mixed_batch_forward(x, *args, adapter_names=adapter_names, **kwargs).to(previous_dtype)
         if self.merged:
             return self.base_layer(x, *args, **kwargs)
         present = [name for name in self.active_adapters if name in self.dvlora_A]
@@ -249,6 +253,31 @@ class Linear(nn.Module, DVLoraLayer):
             hidden = F.linear(self.dvlora_dropout[name](x_in), A_eff)
             result = result + F.linear(hidden, B_eff)
         return result.to(previous_dtype)
+
+    def _check_forward_args(self, x: torch.Tensor, adapter_names: list[str]) -> None:
+        if len(x) != len(adapter_names):
+            raise ValueError(
+                "Length of `adapter_names` should be the same as the number of inputs, but got "
+                f"{len(adapter_names)} and {len(x)} respectively."
+            )
+        if self.merged:
+            # As PEFT's LoRA: a merged delta is in W for every sample, so per-sample adapters cannot be honoured.
+            raise ValueError(
+                "Cannot pass `adapter_names` when there are merged adapters, please call `unmerge_adapter` first."
+            )
+
+    def _mixed_batch_forward(self, x: torch.Tensor, *args: Any, adapter_names: list[str], **kwargs: Any) -> torch.Tensor:
+        """Each sample ``x[i]`` gets the adapter ``adapter_names[i]`` ("__base__": none), as PEFT's LoRA."""
+        result = self.base_layer(x, *args, **kwargs)
+        for name in dict.fromkeys(adapter_names):  # first-seen order: deterministic
+            if name == "__base__" or name not in self.dvlora_A:
+                continue
+            rows = torch.tensor([i for i, item in enumerate(adapter_names) if item == name], device=x.device)
+            A_eff, B_eff = self.folded_factors(name)
+            sub = self._cast_input_dtype(x[rows], A_eff.dtype)
+            delta = F.linear(F.linear(self.dvlora_dropout[name](sub), A_eff), B_eff)
+            result[rows] += delta.to(result.dtype)
+        return result
 
     def _can_fuse(self, x: torch.Tensor, name: str) -> bool:
         """The fused path covers the common case: one adapter, frozen base, no dropout, one dtype, no autocast."""

@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+import copy
+import functools
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any
 
 import torch
 from peft.tuners.tuners_utils import BaseTuner, BaseTunerLayer
 from peft.utils.error import NoMatchingPeftModuleError
+from peft.utils.other import AuxiliaryTrainingWrapper, get_pattern_key
 from torch import nn
 
 from .backbone import ViTBackbone, find_vit_backbone, require_vit_backbone
@@ -20,7 +26,9 @@ from .convneck import (
     bottleneck_width,
     detach_neck_hook,
     ensure_grid_tracker,
+    ensure_image_size_check,
     remove_grid_tracker,
+    remove_image_size_check,
 )
 from .layer import DVLoraLayer, DVLoraTunerLayer, Linear
 
@@ -54,9 +62,18 @@ class DVLoraModel(BaseTuner):
     uses_shared_state: bool = False
 
     # ----------------------------------------------------------------- configuration and matching
-    def _resolve_config(self, config: DVLoraConfig, model: nn.Module) -> Optional[ViTBackbone]:
-        """Fill the model-dependent defaults of ``config`` in place and return the ViT (if any)."""
+    def _resolve_config(self, config: DVLoraConfig, model: nn.Module) -> ViTBackbone | None:
+        """Fill the model-dependent defaults of ``config`` (the tuner's own copy) and return the ViT (if any)."""
         backbone = find_vit_backbone(model)
+        if config.layers_to_transform is not None and backbone is not None:
+            indices = [config.layers_to_transform] if isinstance(config.layers_to_transform, int) else config.layers_to_transform
+            outside = sorted(i for i in indices if i >= backbone.num_blocks)
+            if outside:
+                raise ValueError(
+                    f"DVLoraConfig.layers_to_transform has block index {outside[-1]}, but the {backbone.family} ViT at "
+                    f"'{backbone.path or '<root>'}' has {backbone.num_blocks} transformer blocks (valid indices "
+                    f"0..{backbone.num_blocks - 1})."
+                )
         if config.target_modules is None:
             if backbone is None:
                 linears = [n for n, m in model.named_modules() if isinstance(m, nn.Linear)]
@@ -89,8 +106,17 @@ class DVLoraModel(BaseTuner):
             # PEFT reads the block index after `layers_pattern`; without it, it guesses from the first number.
             config.layers_pattern = backbone.block_container
 
-        if config.conv_neck_layers is None:
-            backbone = backbone or require_vit_backbone(model, "ConvNeck (on by default)")
+        if config.conv_neck_layers is None and backbone is None:
+            # Only reachable with target_modules given (the default targets need a ViT): adapt those, as any PEFT
+            # method would, and add no neck, since there is no token grid to put one on.
+            warnings.warn(
+                f"DV-LoRA: no ViT was found in {type(model).__name__}, so no ConvNeck is added (conv_neck_layers=[]); "
+                "the linear layers named in target_modules are adapted.",
+                UserWarning,
+                stacklevel=4,
+            )
+            config.conv_neck_layers = []
+        elif config.conv_neck_layers is None:
             config.conv_neck_layers = default_conv_neck_layers(backbone.num_blocks)
         elif config.conv_neck_layers:
             backbone = backbone or require_vit_backbone(model, "ConvNeck")
@@ -142,14 +168,16 @@ class DVLoraModel(BaseTuner):
         adapter_name: str,
         autocast_adapter_dtype: bool = True,
         low_cpu_mem_usage: bool = False,
-        state_dict: Optional[dict[str, torch.Tensor]] = None,
+        state_dict: dict[str, torch.Tensor] | None = None,
     ) -> None:
         """Inject the linear adapters (PEFT's machinery), then the ConvNeck blocks of ``adapter_name``.
 
         Overridden rather than done in an injection hook because PEFT runs its hooks only once, in
         ``BaseTuner.__init__``, while ``add_adapter`` / ``load_adapter`` call ``inject_adapter`` directly.
         """
-        config: DVLoraConfig = self.peft_config[adapter_name]
+        # Resolve defaults on a copy: the caller's object may configure other models too (PEFT's configs are reused).
+        config: DVLoraConfig = copy.deepcopy(self.peft_config[adapter_name])
+        self.peft_config[adapter_name] = config
         backbone = self._resolve_config(config, model)
         if state_dict is None:
             self._check_targets(config, model)
@@ -168,6 +196,8 @@ class DVLoraModel(BaseTuner):
         self, backbone: ViTBackbone, adapter_name: str, config: DVLoraConfig, autocast_adapter_dtype: bool
     ) -> None:
         grid = ensure_grid_tracker(backbone.patch_conv)
+        if backbone.image_check is not None:
+            ensure_image_size_check(backbone.image_check, backbone.patch_size)
         bottleneck = bottleneck_width(backbone.embed_dim, config.conv_neck_ratio)
         reference = backbone.patch_conv.weight
         if autocast_adapter_dtype and reference.dtype in (torch.float16, torch.bfloat16):
@@ -208,12 +238,15 @@ class DVLoraModel(BaseTuner):
         target_name: str,
         parent: nn.Module,
         current_key: str,
-        parameter_name: Optional[str] = None,
+        parameter_name: str | None = None,
         **optional_kwargs: Any,
     ) -> None:
+        # As PEFT's LoRA: a pattern key matches a module whose name ends in it; no match keeps r / lora_alpha.
+        r_key = get_pattern_key(peft_config.rank_pattern.keys(), current_key)
+        alpha_key = get_pattern_key(peft_config.alpha_pattern.keys(), current_key)
         kwargs = {
-            "r": peft_config.r,
-            "lora_alpha": peft_config.lora_alpha,
+            "r": peft_config.rank_pattern.get(r_key, peft_config.r),
+            "lora_alpha": peft_config.alpha_pattern.get(alpha_key, peft_config.lora_alpha),
             "lora_dropout": peft_config.lora_dropout,
             "init_weights": peft_config.init_weights,
         }
@@ -237,13 +270,15 @@ class DVLoraModel(BaseTuner):
         merge: bool = True,
         progressbar: bool = False,
         safe_merge: bool = False,
-        adapter_names: Optional[list[str]] = None,
+        adapter_names: list[str] | None = None,
     ) -> nn.Module:
         """PEFT merges/unloads the linear layers; then each ConvNeck holder is replaced.
 
         With ``merge``: by a plain :class:`ConvNeckResidual` holding the necks of the merged adapters (so the
         returned model computes what the adapted model did). Without: removed, hooks included.
         """
+        if merge and safe_merge:
+            self._check_merge_is_finite(adapter_names, necks=True)
         model = super()._unload_and_optionally_merge(
             merge=merge, progressbar=progressbar, safe_merge=safe_merge, adapter_names=adapter_names
         )
@@ -259,9 +294,98 @@ class DVLoraModel(BaseTuner):
                 detach_neck_hook(block)
         if not any(isinstance(m, ConvNeckResidual) for m in model.modules()):
             for module in model.modules():
+                remove_image_size_check(module)
                 if isinstance(module, nn.Conv2d):
                     remove_grid_tracker(module)
         return model
+
+    def merge_adapter(self, adapter_names: list[str] | None = None, safe_merge: bool = False) -> None:
+        """PEFT's ``merge_adapter``; with ``safe_merge`` every layer is checked before any weight changes."""
+        if safe_merge:
+            self._check_merge_is_finite(adapter_names, necks=False)
+        super().merge_adapter(adapter_names=adapter_names, safe_merge=safe_merge)
+
+    def _check_merge_is_finite(self, adapter_names: list[str] | None, necks: bool) -> None:
+        """Raise before anything is merged if any merged weight (or, with ``necks``, kept ConvNeck) is non-finite.
+
+        PEFT's safe merge checks each layer as it merges it, so a refusal leaves the layers visited before
+        merged and (in ``merge_and_unload``) unloaded; this check visits all of them first, one layer's
+        weight copy at a time.
+        """
+        for name, module in self.model.named_modules():
+            if isinstance(module, DVLoraLayer):
+                chosen = adapter_names if adapter_names is not None else module.active_adapters
+                pending = [a for a in chosen if a in module.dvlora_A and a not in module.merged_adapters]
+                if not pending:
+                    continue
+                weight = module.get_base_layer().weight
+                merged = weight.detach().clone()
+                for adapter in pending:
+                    merged += module.get_delta_weight(adapter).detach().to(weight.dtype)
+                if not torch.isfinite(merged).all():
+                    raise ValueError(
+                        f"NaNs detected in the merged weights of {name}: the adapter(s) {', '.join(pending)} seem to be "
+                        "broken. Nothing was merged; the model is unchanged."
+                    )
+            elif necks and isinstance(module, ConvNeckLayer):
+                chosen = adapter_names if adapter_names is not None else module.active_adapters
+                for adapter in (a for a in chosen if a in module.dvlora_neck):
+                    if not all(torch.isfinite(p).all() for p in module.dvlora_neck[adapter].parameters()):
+                        raise ValueError(
+                            f"NaNs detected in the ConvNeck of adapter {adapter} at {name}: it seems to be broken. "
+                            "Nothing was merged; the model is unchanged."
+                        )
+
+    # ------------------------------------------------------------------------- mixed-adapter batches
+    @contextmanager
+    def _enable_peft_forward_hooks(self, *args: Any, **kwargs: Any) -> Iterator[None]:
+        """``model(x, adapter_names=[...])``: sample i runs adapter ``adapter_names[i]`` ("__base__": none).
+
+        As PEFT's LoRA: the names reach every DV-LoRA linear, ConvNeck holder and ``modules_to_save``
+        wrapper through forward pre-hooks for the duration of the call; inference only; unknown names
+        and merged adapters are refused before the forward pass.
+        """
+        adapter_names = kwargs.pop("adapter_names", None)
+        if adapter_names is None:
+            yield
+            return
+        self._check_adapter_names(adapter_names)
+        hook = functools.partial(_adapter_names_pre_forward_hook, adapter_names=list(adapter_names))
+        handles = [
+            module.register_forward_pre_hook(hook, with_kwargs=True)
+            for module in self.model.modules()
+            if isinstance(module, (DVLoraLayer, ConvNeckLayer, AuxiliaryTrainingWrapper))
+        ]
+        try:
+            yield
+        finally:
+            for handle in handles:
+                handle.remove()
+
+    def _check_adapter_names(self, adapter_names: Any) -> None:
+        if isinstance(adapter_names, str) or not all(isinstance(n, str) for n in adapter_names):
+            raise TypeError(f"adapter_names must be a list of adapter names, one per sample, got {adapter_names!r}.")
+        if self.model.training:  # the wrapped model's mode: PEFT's wrappers start in training mode whatever it is
+            raise ValueError(
+                "Cannot pass `adapter_names` when the model is in training mode; call model.eval() first."
+            )
+        known: set[str] = set()
+        for module in self.model.modules():
+            if isinstance(module, DVLoraLayer):
+                known |= set(module.dvlora_A.keys())
+                if module.merged:
+                    raise ValueError(
+                        "Cannot pass `adapter_names` when there are merged adapters, please call `unmerge_adapter` "
+                        "first."
+                    )
+            elif isinstance(module, ConvNeckLayer):
+                known |= set(module.dvlora_neck.keys())
+        unknown = sorted({n for n in adapter_names if n != "__base__"} - known)
+        if unknown:
+            raise ValueError(
+                f"adapter_names holds unknown adapter(s) {', '.join(map(repr, unknown))}; this model has "
+                f"{', '.join(map(repr, sorted(known)))}. Use '__base__' for a sample that should run without adapter."
+            )
 
     # ------------------------------------------------------------------------------- state dicts
     @classmethod
@@ -290,3 +414,8 @@ class DVLoraModel(BaseTuner):
                     "trained for a base model of another size or rank; load it into the base it was trained on."
                 )
         return remapped
+
+
+def _adapter_names_pre_forward_hook(module: nn.Module, args: Any, kwargs: dict[str, Any], adapter_names: list[str]):
+    kwargs["adapter_names"] = adapter_names
+    return args, kwargs

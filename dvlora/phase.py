@@ -15,7 +15,8 @@ hold u and v, and they would never train after the warm-up (the reference code's
 
 from __future__ import annotations
 
-from typing import Any, Iterator, Optional, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import torch
 from torch import nn
@@ -42,7 +43,7 @@ def _check_phase(phase: str) -> None:
         )
 
 
-def set_phase(model: nn.Module, phase: str, adapter_names: Optional[Sequence[str]] = None) -> None:
+def set_phase(model: nn.Module, phase: str, adapter_names: Sequence[str] | None = None) -> None:
     """Make exactly A and B (``"lora"``) or exactly u and v (``"vector"``) of the DV-LoRA layers trainable.
 
     Applies to ``adapter_names`` (default: each layer's active adapters). ConvNeck blocks and
@@ -68,7 +69,7 @@ def set_phase(model: nn.Module, phase: str, adapter_names: Optional[Sequence[str
                 param.grad = None
 
 
-def get_phase(model: nn.Module) -> Optional[str]:
+def get_phase(model: nn.Module) -> str | None:
     """The phase of the first active DV-LoRA adapter: ``"lora"``, ``"vector"``, or None (not set: all train)."""
     for _, layer in _dvlora_layers(model):
         for adapter in layer.active_adapters:
@@ -102,7 +103,7 @@ def check_optimizer(model: nn.Module, optimizer: torch.optim.Optimizer) -> None:
         )
 
 
-def _find_config(model: nn.Module, adapter_name: Optional[str]) -> DVLoraConfig:
+def _find_config(model: nn.Module, adapter_name: str | None) -> DVLoraConfig:
     configs = getattr(model, "peft_config", None)
     if not isinstance(configs, dict) or not configs:
         raise ValueError(f"{type(model).__name__} has no peft_config: pass warmup_steps to PhaseScheduler.")
@@ -132,10 +133,10 @@ class PhaseScheduler:
     def __init__(
         self,
         model: nn.Module,
-        warmup_steps: Optional[int] = None,
+        warmup_steps: int | None = None,
         *,
-        optimizer: Optional[torch.optim.Optimizer] = None,
-        adapter_name: Optional[str] = None,
+        optimizer: torch.optim.Optimizer | None = None,
+        adapter_name: str | None = None,
     ) -> None:
         if warmup_steps is None:
             warmup_steps = _find_config(model, adapter_name).warmup_steps
