@@ -7,12 +7,16 @@ Training step of ViT-S/14 at 224×280, batch 2 (forward, loss, backward, AdamW s
 Inference at 224×280:
   * ViT-S/14 base vs merged DV-LoRA (no ConvNeck: the merged model has the base architecture),
   * ViT-B/14 base vs merged DV-LoRA with ConvNeck at 4 blocks.
+torch.compile (inductor) vs eager, ViT-S/14 with DV-LoRA r=4 and ConvNeck at 4 blocks (skip with --no-compile;
+compiling takes minutes on a small CPU):
+  * training step in the "lora" phase (the fused low-rank path), compiled vs eager,
+  * inference of the unmerged adapted model, compiled vs eager.
 
 Variants run interleaved (round robin) and the median per variant is reported, so slow drifts of
 the machine hit every variant alike. Targets: DV-LoRA ≤ 1.00× PEFT LoRA and ≤ 1.05× the frozen base;
 merged ≤ 1.01× base; merged + ConvNeck ≤ 1.05× base.
 
-    python benchmarks/adapter_overhead.py [--repeats 15] [--threads 2] [--device cpu]
+    python benchmarks/adapter_overhead.py [--repeats 15] [--threads 2] [--device cpu] [--no-compile]
 """
 
 from __future__ import annotations
@@ -38,14 +42,17 @@ def vit(name: str, device: torch.device) -> torch.nn.Module:
     return timm.create_model(name, pretrained=False, dynamic_img_size=True).to(device)
 
 
-def train_step_fn(model: torch.nn.Module, x: torch.Tensor, input_grad: bool) -> Callable[[], None]:
+def train_step_fn(
+    model: torch.nn.Module, x: torch.Tensor, input_grad: bool, forward: Callable | None = None
+) -> Callable[[], None]:
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-4) if params else None
     model.train()
+    forward = forward or model.forward_features
 
     def step() -> None:
         inp = x.detach().requires_grad_(input_grad)
-        loss = model.forward_features(inp).float().square().mean()
+        loss = forward(inp).float().square().mean()
         if optimizer is not None:
             optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -55,12 +62,13 @@ def train_step_fn(model: torch.nn.Module, x: torch.Tensor, input_grad: bool) -> 
     return step
 
 
-def infer_fn(model: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
+def infer_fn(model: torch.nn.Module, x: torch.Tensor, forward: Callable | None = None) -> Callable[[], None]:
     model.eval()
+    forward = forward or model.forward_features
 
     def run() -> None:
-        with torch.inference_mode():
-            model.forward_features(x)
+        with torch.no_grad():  # not inference_mode: compiled graphs may not run on inference tensors
+            forward(x)
 
     return run
 
@@ -91,6 +99,7 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -146,6 +155,41 @@ def main() -> None:
         f"  ratio ViT-B merged + ConvNeck / base = {t['ViT-B merged DV-LoRA + ConvNeck'] / t['ViT-B base']:.3f}"
         "  (target <= 1.05)"
     )
+    if not args.no_compile:
+        compile_rows(x, args, device)
+
+
+def compile_rows(x: torch.Tensor, args: argparse.Namespace, device: torch.device) -> None:
+    """Compiled vs eager, same model object for both (the compiled function shares its parameters)."""
+    config = {"r": 4, "target_modules": ["fc1", "fc2"], "conv_neck_layers": [2, 5, 8, 11], "init_weights": False}
+    trained = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**config))
+    compiled_features = torch.compile(trained.forward_features)
+    eager_step = train_step_fn(trained, x, input_grad=False)
+    dvlora.set_phase(trained, "lora")
+    compiled_step = train_step_fn(trained, x, input_grad=False, forward=compiled_features)
+    start = time.perf_counter()
+    compiled_step()
+    print(f"\n(training graph compiled in {time.perf_counter() - start:.0f} s)")
+    t = measure({"eager": eager_step, "compiled": compiled_step}, args.repeats, args.warmup, device)
+    print(f"ViT-S/14 + DV-LoRA + ConvNeck training step, lora phase, {HEIGHT}x{WIDTH}, batch {BATCH}:")
+    for name, value in t.items():
+        print(f"  {name:10s} {value * 1000:8.1f} ms")
+    print(f"  ratio compiled / eager = {t['compiled'] / t['eager']:.3f}")
+
+    served = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**config)).eval()
+    compiled_infer = torch.compile(served.forward_features)
+    start = time.perf_counter()
+    with torch.no_grad():
+        compiled_infer(x)
+    print(f"\n(inference graph compiled in {time.perf_counter() - start:.0f} s)")
+    t = measure(
+        {"eager": infer_fn(served, x), "compiled": infer_fn(served, x, forward=compiled_infer)},
+        args.repeats, args.warmup, device,
+    )
+    print(f"ViT-S/14 + DV-LoRA + ConvNeck inference (unmerged), {HEIGHT}x{WIDTH}, batch {BATCH}:")
+    for name, value in t.items():
+        print(f"  {name:10s} {value * 1000:8.1f} ms")
+    print(f"  ratio compiled / eager = {t['compiled'] / t['eager']:.3f}")
 
 
 if __name__ == "__main__":

@@ -255,7 +255,35 @@ def test_models_without_token_grid_get_a_clear_error(name: str) -> None:
     model = create_timm(name, num_classes=4)
     target = "fc" if name == "resnet18" else "fc1"
     with pytest.raises(ValueError, match=r"ConvNeck.*plain ViT token sequence.*conv_neck_layers=\[\]"):
-        get_peft_model(model, DVLoraConfig(target_modules=[target]))
-    # and with ConvNeck off, the linear adapters alone work
-    adapted = get_peft_model(create_timm(name, num_classes=4), DVLoraConfig(target_modules=[target], conv_neck_layers=[]))
+        get_peft_model(model, DVLoraConfig(target_modules=[target], conv_neck_layers=[0]))
+    # the default placement adds no neck there: the linear adapters alone, with a warning that says so
+    with pytest.warns(UserWarning, match="no ConvNeck is added"):
+        adapted = get_peft_model(create_timm(name, num_classes=4), DVLoraConfig(target_modules=[target]))
     assert any(isinstance(m, dvlora.Linear) for m in adapted.modules())
+    assert not any(isinstance(m, dvlora.ConvNeckLayer) for m in adapted.modules())
+    assert adapted.peft_config["default"].conv_neck_layers == []
+
+
+def test_image_size_not_a_multiple_of_the_patch_says_what_to_do() -> None:
+    model = get_peft_model(tiny_timm_vit(), DVLoraConfig())
+    with pytest.raises(ValueError, match=r"60×70 pixels, not a multiple of the patch size 14×14.*56×70 or 70×70.*dynamic_img_pad=True"):
+        model(torch.randn(1, 3, 60, 70))
+    model(torch.randn(1, 3, 56, 70))  # multiples pass
+    plain = model.unload()
+    assert not any(m._forward_pre_hooks for m in plain.modules())
+
+
+def test_padding_vit_takes_any_size_with_conv_neck() -> None:
+    from timm.models.vision_transformer import VisionTransformer
+
+    torch.manual_seed(0)
+    base = VisionTransformer(
+        img_size=56, patch_size=14, embed_dim=32, depth=2, num_heads=2, num_classes=0, dynamic_img_size=True,
+        dynamic_img_pad=True,
+    ).eval()
+    x = torch.randn(1, 3, 60, 70)
+    with torch.no_grad():
+        expected = base(x)
+        model = get_peft_model(base, DVLoraConfig())
+        assert torch.equal(model(x), expected)
+    assert model.base_model.model.blocks[1].conv_neck.grid.hw == (5, 5)

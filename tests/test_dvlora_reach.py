@@ -13,10 +13,10 @@ import timm
 import torch
 from peft import PeftModel, get_peft_model
 from torch import nn
+from vit_builders import output_tensor, randomize_, tiny_timm_vit
 
 import dvlora
 from dvlora import ConvNeck, DVLoraConfig
-from vit_builders import output_tensor, randomize_, tiny_timm_vit
 
 EVA_PATTERNS = ("*dinov3*", "eva02_*", "*rope*")
 EVA_NAMES = sorted({name for pattern in EVA_PATTERNS for name in timm.list_models(pattern)})
@@ -35,7 +35,7 @@ REAL_WIDTH = ("vit_small_patch16_dinov3", "vit_small_plus_patch16_dinov3", "eva0
 
 def build_eva(name: str, narrow: bool = True, depth: int = 4) -> nn.Module:
     torch.manual_seed(0)
-    kwargs = dict(embed_dim=64, num_heads=2) if narrow else {}
+    kwargs = {"embed_dim": 64, "num_heads": 2} if narrow else {}
     model = timm.create_model(name, pretrained=False, img_size=64, depth=depth, num_classes=0, dynamic_img_size=True, **kwargs)
     return randomize_(model.eval(), scale=0.2)
 

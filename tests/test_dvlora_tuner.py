@@ -136,7 +136,9 @@ def test_trainable_count_vit_b14_in_each_phase() -> None:
     counts["vector"] = trainable()
     expected = {"all": ab + uv, "lora": ab, "vector": uv}
     assert counts == expected, f"trainable counts {counts} != from shapes {expected}"
-    assert expected["lora"] == 368_640 and expected["vector"] == 46_176  # EndoDAC's table (spec §5.6)
+    # By hand for ViT-B (12 blocks, fc1 768→3072, fc2 3072→768), paper eq. 2 with r = 4:
+    # A, B: 12·4·(768+3072)·2 = 368,640; u, v: 12·((4+3072) + (4+768)) = 46,176.
+    assert expected["lora"] == 368_640 and expected["vector"] == 46_176
 
 
 # -------------------------------------------------------------------------------------- save / load
@@ -188,6 +190,46 @@ def test_inject_adapter_in_model_and_state_dict_roundtrip() -> None:
 
 
 # ---------------------------------------------------------------------------------- merge / adapters
+def _tuner_state(model: nn.Module) -> tuple[int, dict[str, torch.Tensor]]:
+    layers = sum(isinstance(m, dvlora.DVLoraTunerLayer) for m in model.modules())
+    return layers, {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+@pytest.mark.parametrize("how", ["merge_and_unload", "merge_adapter"])
+def test_refused_safe_merge_leaves_the_model_as_it_was(how: str) -> None:
+    model = get_peft_model(tiny_timm_vit(dim=32, depth=4), DVLoraConfig(init_weights=False))
+    last = model.base_model.model.blocks[3].mlp.fc2  # visited last: every other layer would be merged first
+    with torch.no_grad():
+        last.dvlora_B["default"][0, 0] = float("nan")
+    count, state = _tuner_state(model)
+    assert count == 8 + 4  # 8 linears, 4 ConvNeck holders
+    with pytest.raises(ValueError, match=r"NaNs detected in the merged weights of .*blocks\.3\.mlp\.fc2.*unchanged"):
+        getattr(model, how)(safe_merge=True)
+    count_after, state_after = _tuner_state(model)
+    assert count_after == count and state_after.keys() == state.keys()
+    for key, value in state.items():
+        torch.testing.assert_close(state_after[key], value, rtol=0, atol=0, equal_nan=True, msg=key)
+    assert not any(m.merged for m in model.modules() if isinstance(m, dvlora.Linear))
+    with torch.no_grad():  # and it still merges once the adapter is repaired
+        last.dvlora_B["default"][0, 0] = 0.0
+    x = torch.randn(1, 3, 28, 42)
+    with torch.no_grad():
+        expected = model(x)
+        merged = model.merge_and_unload(safe_merge=True)
+        assert (merged(x) - expected).abs().max() <= 1e-4 * expected.abs().max()
+
+
+def test_refused_safe_merge_of_a_broken_conv_neck() -> None:
+    model = get_peft_model(tiny_timm_vit(dim=32, depth=4), DVLoraConfig())
+    with torch.no_grad():
+        model.base_model.model.blocks[3].conv_neck.dvlora_neck["default"].conv2.weight[0, 0, 0, 0] = float("inf")
+    count, _ = _tuner_state(model)
+    with pytest.raises(ValueError, match=r"ConvNeck of adapter default at .*blocks\.3\.conv_neck"):
+        model.merge_and_unload(safe_merge=True)
+    assert _tuner_state(model)[0] == count
+
+
+
 def test_merge_unmerge_and_safe_merge() -> None:
     model = get_peft_model(TwoLinear(), DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, **NO_NECK))
     x = torch.randn(5, 10)
@@ -355,6 +397,39 @@ def test_default_targets_without_vit_say_what_to_do() -> None:
         get_peft_model(TwoLinear(), DVLoraConfig(**NO_NECK))
 
 
+def test_layers_to_transform_outside_the_vit_names_index_and_range() -> None:
+    for kwargs in ({}, {"target_modules": ["fc1"]}):
+        with pytest.raises(ValueError, match=r"layers_to_transform has block index 99.*12 transformer blocks \(valid indices 0\.\.11\)"):
+            get_peft_model(tiny_timm_vit(dim=32, depth=12), DVLoraConfig(layers_to_transform=[3, 99], **kwargs, **NO_NECK))
+
+
+def test_truncated_adapter_file_is_named(tmp_path) -> None:
+    get_peft_model(tiny_timm_vit(dim=32, depth=2), DVLoraConfig()).save_pretrained(tmp_path)
+    weights = tmp_path / "adapter_model.safetensors"
+    data = weights.read_bytes()
+    for cut in (5, len(data) // 2, len(data) - 3):  # inside the header length, the header, the tensor data
+        weights.write_bytes(data[:cut])
+        with pytest.raises(ValueError, match=rf"{weights}.* is not a complete safetensors file \({cut} bytes"):
+            PeftModel.from_pretrained(tiny_timm_vit(dim=32, depth=2), tmp_path)
+        with pytest.raises(ValueError, match="not a complete safetensors file"):
+            dvlora.check_safetensors_file(weights)
+    weights.write_bytes(data)
+    dvlora.check_safetensors_file(weights)  # the complete file passes
+    PeftModel.from_pretrained(tiny_timm_vit(dim=32, depth=2), tmp_path)
+
+
+def test_product_cites_the_paper_or_reference_code_not_spec_notes() -> None:
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    files = [*sorted((root / "dvlora").glob("*.py")), root / "docs" / "dvlora.md", root / "benchmarks" / "adapter_overhead.py"]
+    files += sorted((root / "tests").glob("test_dvlora_*.py")) + [root / "tests" / "vit_builders.py"]
+    pattern = re.compile("spec" + r"\s*§|_" + r"spec\.md|shared/" + "specs")  # split so this file does not match itself
+    hits = [f"{f.relative_to(root)}:{i}" for f in files for i, line in enumerate(f.read_text().splitlines(), 1) if pattern.search(line)]
+    assert not hits, f"citations of spec notes the repository does not hold: {hits}"
+
+
 @pytest.mark.parametrize("r", [0, -2, 1.5])
 def test_bad_rank(r) -> None:
     with pytest.raises(ValueError, match="r must be a positive integer"):
@@ -384,6 +459,9 @@ def test_unknown_phase() -> None:
         ({"conv_neck_layers": [1, 1]}, "repeated"),
         ({"conv_neck_kernel_size": 2}, "odd"),
         ({"conv_neck_ratio": 0.0}, "conv_neck_ratio"),
+        ({"lora_alpha": float("nan")}, "lora_alpha must be a finite positive number, got nan"),
+        ({"lora_alpha": float("inf")}, "lora_alpha must be a finite positive number, got inf"),
+        ({"lora_alpha": -float("inf")}, "lora_alpha must be a finite positive number"),
     ],
 )
 def test_config_validation(kwargs, message) -> None:
