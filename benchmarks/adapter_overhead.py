@@ -16,7 +16,7 @@ Variants run interleaved (round robin) and the median per variant is reported, s
 the machine hit every variant alike. Targets: DV-LoRA ≤ 1.00× PEFT LoRA and ≤ 1.05× the frozen base;
 merged ≤ 1.01× base; merged + ConvNeck ≤ 1.05× base.
 
-    python benchmarks/adapter_overhead.py [--repeats 15] [--threads 2] [--device cpu] [--no-compile]
+    python benchmarks/adapter_overhead.py [--repeats 15] [--threads 2] [--device cpu] [--no-compile | --compile-only]
 """
 
 from __future__ import annotations
@@ -100,6 +100,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
+    parser.add_argument("--compile-only", action="store_true", help="run only the torch.compile rows")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -108,6 +109,9 @@ def main() -> None:
           f"{torch.get_num_threads()} threads, device {device}"
           + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
     x = torch.randn(BATCH, 3, HEIGHT, WIDTH, device=device)
+    if args.compile_only:
+        compile_rows(x, args, device)
+        return
 
     frozen = vit("vit_small_patch14_dinov2", device).requires_grad_(False)
     lora = get_peft_model(vit("vit_small_patch14_dinov2", device), LoraConfig(r=4, lora_alpha=4, target_modules=["fc1", "fc2"]))
@@ -164,9 +168,10 @@ def compile_rows(x: torch.Tensor, args: argparse.Namespace, device: torch.device
     config = {"r": 4, "target_modules": ["fc1", "fc2"], "conv_neck_layers": [2, 5, 8, 11], "init_weights": False}
     trained = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**config))
     compiled_features = torch.compile(trained.forward_features)
+    # Both optimisers over every adapter tensor, built before the phase is set (the documented rule).
     eager_step = train_step_fn(trained, x, input_grad=False)
-    dvlora.set_phase(trained, "lora")
     compiled_step = train_step_fn(trained, x, input_grad=False, forward=compiled_features)
+    dvlora.set_phase(trained, "lora")
     start = time.perf_counter()
     compiled_step()
     print(f"\n(training graph compiled in {time.perf_counter() - start:.0f} s)")
