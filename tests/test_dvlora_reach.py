@@ -312,13 +312,11 @@ def test_pattern_validation(kwargs, message) -> None:
 
 
 # ----------------------------------------------------------------------------------------- compile
-def compile_check(backend: str, dim: int, depth: int) -> None:
-    torch.manual_seed(0)
-    model = get_peft_model(randomize_(tiny_timm_vit(dim=dim, depth=depth), scale=0.2), DVLoraConfig(init_weights=False))
+def compile_check(model: nn.Module, x: torch.Tensor, backend: str) -> None:
+    """Compiled vs eager: outputs and every adapter gradient within 1e-4, in training and inference."""
     perturb_adapters(model)
-    layer = model.base_model.model.blocks[0].mlp.fc1
-    x = torch.randn(2, 3, 28, 42)
-    assert layer._can_fuse(torch.randn(2, 6, dim), "default")  # the compiled graph traces the fused path
+    layer = next(m for m in model.modules() if isinstance(m, dvlora.Linear))
+    assert layer._can_fuse(torch.randn(2, layer.in_features), "default")  # the compiled graph traces the fused path
     model.train()
     eager = model(x)
     eager.square().mean().backward()
@@ -329,7 +327,7 @@ def compile_check(backend: str, dim: int, depth: int) -> None:
     out.square().mean().backward()
     assert rel_err(out, eager) <= 1e-4
     grads = {n: p.grad for n, p in model.named_parameters() if p.grad is not None}
-    assert set(grads) == set(eager_grads) and all(".dvlora_" in n for n in grads)
+    assert set(grads) == set(eager_grads) and grads and all(".dvlora_" in n for n in grads)
     for name, grad in grads.items():
         assert rel_err(grad, eager_grads[name]) <= 1e-4, name
     model.eval()
@@ -337,14 +335,19 @@ def compile_check(backend: str, dim: int, depth: int) -> None:
         assert rel_err(compiled(x), model(x)) <= 1e-4
 
 
-def test_torch_compile_training_and_inference_graph() -> None:
-    # aot_eager: dynamo's graph capture and AOT autograd (where a custom autograd.Function can break), without
-    # inductor's C++ code generation, which takes minutes on a 2-core CPU.
+def test_torch_compile_dvlora_linears() -> None:
+    # aot_eager: dynamo's graph capture and AOT autograd (where the fused autograd.Function could break), without
+    # inductor's C++ code generation, which takes minutes on a 2-core CPU; the ViT and inductor runs are `slow`.
+    torch.manual_seed(0)
+    model = get_peft_model(MLP(), DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, conv_neck_layers=[]))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        compile_check("aot_eager", dim=16, depth=1)
+        compile_check(model, torch.randn(8, 10), "aot_eager")
 
 
 @pytest.mark.slow
-def test_torch_compile_inductor() -> None:
-    compile_check("inductor", dim=32, depth=2)
+@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
+def test_torch_compile_vit_with_conv_neck(backend: str) -> None:
+    torch.manual_seed(0)
+    model = get_peft_model(randomize_(tiny_timm_vit(dim=16, depth=2), scale=0.2), DVLoraConfig(init_weights=False))
+    compile_check(model, torch.randn(2, 3, 28, 42), backend)
