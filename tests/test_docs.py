@@ -1,0 +1,151 @@
+"""The documentation site is real: its guides run, its commands exist, its API pages document every name.
+
+Conventions of the guide pages (docs/guides/*.md), checked here:
+
+- ``python`` and ``bash`` blocks are executed, in page order, in one fresh temporary folder, as one
+  Python session (the page reads as one script; bash blocks run from it, so names defined above a
+  bash block are still there below it). ``tests/`` is on ``PYTHONPATH`` (the tiny fake data builders
+  live there).
+- ``shell`` blocks are shown, not executed (a paper-scale run): every ``python -m endodac_recipe.<cmd>``
+  in them (and in the executed blocks) is checked against that command's ``--help``: each flag used
+  must be one the command accepts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+GUIDES = ROOT / "docs" / "guides"
+FAST_GUIDES = ["adapt-a-vit.md", "train-on-scared.md", "method.md"]
+# Each trains tiny ViT-S runs through the command line (minutes on a 2-core CPU).
+SLOW_GUIDES = ["your-endoscope.md", "several-endoscopes.md"]
+BLOCK = re.compile(r"^```(\w+)[^\n]*\n(.*?)^```", flags=re.S | re.M)
+
+
+def blocks(page: Path) -> list[tuple[str, str]]:
+    """The fenced blocks of a page as (language, code), in order."""
+    return [(lang, code) for lang, code in BLOCK.findall(page.read_text())]
+
+
+_BASH_STEP = """
+sys.stdout.flush()
+subprocess.run(["bash", "-euo", "pipefail", "-c", {code!r}], check=True)
+"""
+
+
+def page_script(page: Path) -> str:
+    """One Python script of a guide's executed blocks, in page order (bash blocks run from it)."""
+    parts = ["import subprocess, sys"]
+    for lang, code in blocks(page):
+        if lang == "python":
+            parts.append(code)
+        elif lang == "bash":
+            parts.append(_BASH_STEP.format(code=code))
+    return "\n".join(parts)
+
+
+def run_page(page: Path, cwd: Path, timeout: int) -> str:
+    """Execute a guide in ``cwd`` as one session; returns what it printed. Fails on the first error."""
+    assert any(lang in ("python", "bash") for lang, _ in blocks(page)), f"{page.name} has no executed code"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), OMP_NUM_THREADS="1")
+    # ``python`` in the bash blocks is this interpreter.
+    env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
+    result = subprocess.run([sys.executable, "-c", page_script(page)], cwd=cwd, env=env, capture_output=True,
+                            text=True, timeout=timeout)
+    assert result.returncode == 0, f"{page.name}:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}"
+    return result.stdout
+
+
+def test_every_guide_is_tested_and_in_the_nav() -> None:
+    pages = sorted(p.name for p in GUIDES.glob("*.md"))
+    assert pages == sorted(FAST_GUIDES + SLOW_GUIDES)
+    nav = (ROOT / "mkdocs.yml").read_text()
+    for page in pages:
+        assert f"guides/{page}" in nav, page
+        assert any(lang in ("python", "bash") for lang, _ in blocks(GUIDES / page)), f"{page}: nothing executed"
+
+
+def test_guide_adapt_a_vit_runs(tmp_path: Path) -> None:
+    out = run_page(GUIDES / "adapt-a-vit.md", tmp_path, timeout=600)
+    assert "adapted: 8 linears, e.g. ['blocks.0.mlp.fc1', 'blocks.0.mlp.fc2']" in out
+    assert "0 lora ['dvlora_A', 'dvlora_B']" in out and "2 vector ['dvlora_u', 'dvlora_v']" in out
+    assert "found: hf" in out and "found: dinov2 with 5 prefix tokens" in out
+    assert "merged equals adapted: True" in out
+    assert "refused:" in out
+    assert (tmp_path / "my-adapter" / "adapter_model.safetensors").is_file()
+
+
+def test_guide_train_on_scared_prepares_the_fake_release(tmp_path: Path) -> None:
+    out = run_page(GUIDES / "train-on-scared.md", tmp_path, timeout=600)
+    assert "train samples: 3 colour: (3, 3, 32, 64)" in out
+    assert "test frames: 4 depth (mm): 31.0" in out  # fake keyframe: Z = 30 + frame mm, frames 1-4 tested
+    assert (tmp_path / "scared" / "splits" / "gt_depths.npz").is_file()
+
+
+def test_guide_method_checks_the_formulas(tmp_path: Path) -> None:
+    out = run_page(GUIDES / "method.md", tmp_path, timeout=600)
+    assert "lora phase: ['dvlora_A', 'dvlora_B', 'dvlora_neck']" in out
+    assert "vector phase: ['dvlora_neck', 'dvlora_u', 'dvlora_v']" in out
+    assert "L_p and L_e as in eqs. 5-6" in out
+
+
+# ---------------------------------------------------------------------------------- commands
+def _commands(page: Path) -> list[list[str]]:
+    """Every ``python -m endodac_recipe.<cmd> ...`` command of a page, as argv after ``-m``."""
+    found = []
+    for lang, code in blocks(page):
+        if lang not in ("bash", "shell"):
+            continue
+        for line in code.replace("\\\n", " ").splitlines():
+            line = line.split("  #")[0]
+            words = shlex.split(line, comments=True)
+            for i, word in enumerate(words[:-1]):
+                if word == "-m" and words[i + 1].startswith("endodac_recipe."):
+                    found.append(words[i + 1 :])
+    return found
+
+
+def _check_command(page: str, argv: list[str]) -> None:
+    """Parse the command with its own parser (flags, choices, types); train also resolves its config."""
+    module = importlib.import_module(argv[0])
+    parser: argparse.ArgumentParser = module.build_parser()
+    # A value the shell computes (``$(cat intrinsics.txt)``) is known only when the page runs.
+    substituted = any("$" in word for word in argv)
+    try:
+        args = None if substituted else parser.parse_args(argv[1:])
+    except SystemExit as error:
+        raise AssertionError(f"{page}: python -m {' '.join(argv)} is refused by its parser") from error
+    help_text = parser.format_help()
+    if argv[0] == "endodac_recipe.prepare":
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        help_text = sub.choices[argv[1]].format_help()
+    for flag in (a.split("=")[0] for a in argv[1:] if a.startswith("--")):
+        assert flag in help_text, f"{page}: {flag} is not in the --help of {argv[0]}"
+    if argv[0] == "endodac_recipe.train" and args is not None:
+        from endodac_recipe.config import config_from_arguments
+
+        config_from_arguments(args)  # raises on values the run would refuse (sizes, frame ids)
+
+
+@pytest.mark.parametrize("page", FAST_GUIDES + SLOW_GUIDES)
+def test_guide_commands_are_accepted_by_their_parsers(page: str) -> None:
+    commands = _commands(GUIDES / page)
+    for argv in commands:
+        _check_command(page, argv)
+
+
+def test_command_check_catches_a_wrong_flag() -> None:
+    with pytest.raises(AssertionError, match="refused by its parser"):
+        _check_command("x.md", ["endodac_recipe.evaluate", "--run", "r", "--protocol", "paper"])
+    with pytest.raises(ValueError, match="multiple of 32"):
+        _check_command("x.md", ["endodac_recipe.train", "--data", "video", "--height", "100"])
