@@ -34,6 +34,18 @@ def _markdown(text: str) -> str:
     return _ROLE.sub(r"`\1`", text)
 
 
+_CODE_SPAN = re.compile(r"(`+[^`]*`+)")
+
+
+def _plain(text: str) -> str:
+    """Help strings and comments are plain text: ``runs/endodac-<time>`` is not an HTML tag.
+
+    ``<`` is escaped outside code spans only (inside them Markdown shows text as it is).
+    """
+    parts = _CODE_SPAN.split(_markdown(text))
+    return "".join(part if i % 2 else part.replace("<", "&lt;") for i, part in enumerate(parts))
+
+
 def _help_of_field(value: ast.AST | None) -> str | None:
     """The ``help`` string of ``field(..., metadata={"help": ...})``, or None."""
     if not (isinstance(value, ast.Call) and getattr(value.func, "id", getattr(value.func, "attr", None)) == "field"):
@@ -74,7 +86,7 @@ class ProjectDocstrings(griffe.Extension):
             text = _help_of_field(node.value)
         text = text or _comment_above(attr)
         if text:
-            attr.docstring = griffe.Docstring(_markdown(text), parent=attr, lineno=attr.lineno)
+            attr.docstring = griffe.Docstring(_plain(text), parent=attr, lineno=attr.lineno)
 
     def on_class_members(self, *, node: Any, cls: griffe.Class, agent: Any, **kwargs: Any) -> None:
         if not isinstance(node, ast.ClassDef) or not _ours(cls):
@@ -95,7 +107,7 @@ class ProjectDocstrings(griffe.Extension):
                 griffe.DocstringParameter(
                     name,
                     annotation=member.annotation if member is not None else None,
-                    description=_markdown(_help_of_field(statement.value) or ""),
+                    description=_plain(_help_of_field(statement.value) or ""),
                     value=_default_of_field(statement.value),
                 )
             )

@@ -29,7 +29,7 @@ GUIDES = ROOT / "docs" / "guides"
 FAST_GUIDES = ["adapt-a-vit.md", "train-on-scared.md", "method.md"]
 # Each trains tiny ViT-S runs through the command line (minutes on a 2-core CPU).
 SLOW_GUIDES = ["your-endoscope.md", "several-endoscopes.md"]
-BLOCK = re.compile(r"^```(\w+)[^\n]*\n(.*?)^```", flags=re.S | re.M)
+BLOCK = re.compile(r"^```(\w+)[^\n]*\n(.*?)^```", flags=re.DOTALL | re.MULTILINE)
 
 
 def blocks(page: Path) -> list[tuple[str, str]]:
@@ -60,7 +60,7 @@ def run_page(page: Path, cwd: Path, timeout: int) -> str:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), OMP_NUM_THREADS="1")
     # ``python`` in the bash blocks is this interpreter.
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
-    result = subprocess.run([sys.executable, "-c", page_script(page)], cwd=cwd, env=env, capture_output=True,
+    result = subprocess.run([sys.executable, "-c", page_script(page)], cwd=cwd, env=env, capture_output=True, check=False,
                             text=True, timeout=timeout)
     assert result.returncode == 0, f"{page.name}:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}"
     return result.stdout
@@ -149,3 +149,99 @@ def test_command_check_catches_a_wrong_flag() -> None:
         _check_command("x.md", ["endodac_recipe.evaluate", "--run", "r", "--protocol", "paper"])
     with pytest.raises(ValueError, match="multiple of 32"):
         _check_command("x.md", ["endodac_recipe.train", "--data", "video", "--height", "100"])
+
+
+# ---------------------------------------------------------------------------------- API pages
+def _build_api_page(tmp_path: Path) -> str:
+    """Build docs/api/dvlora.md alone with the site's own mkdocs.yml settings; returns its HTML."""
+    pytest.importorskip("mkdocstrings", reason="needs the docs extra: pip install -e '.[docs]'")
+    import yaml
+
+    config = yaml.safe_load((ROOT / "mkdocs.yml").read_text())
+    docs = tmp_path / "docs"
+    (docs / "api").mkdir(parents=True)
+    (docs / "api" / "dvlora.md").write_text((ROOT / "docs" / "api" / "dvlora.md").read_text())
+    python = config["plugins"][1]["mkdocstrings"]["handlers"]["python"]
+    python["paths"] = [str(ROOT)]
+    python["options"]["extensions"] = [str(ROOT / "docs" / "griffe_dvlora.py")]
+    config.update(docs_dir=str(docs), site_dir=str(tmp_path / "site"))
+    config.pop("nav")
+    # The page links to guides this one-page site does not have; the full build checks those links.
+    config["validation"] = {"links": {"not_found": "ignore"}}
+    (tmp_path / "mkdocs.yml").write_text(yaml.safe_dump(config))
+    env = dict(os.environ, NO_MKDOCS_2_WARNING="1")
+    result = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(tmp_path / "mkdocs.yml")],
+                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return (tmp_path / "site" / "api" / "dvlora" / "index.html").read_text()
+
+
+def _sections(html: str) -> dict[str, str]:
+    """HTML of each top-level object of the page (``id="dvlora.NAME"`` up to the next one)."""
+    starts = [(m.group(1), m.start()) for m in re.finditer(r'id="dvlora\.([A-Za-z_]+)"', html)]
+    return {name: html[start : (starts[i + 1][1] if i + 1 < len(starts) else len(html))]
+            for i, (name, start) in enumerate(starts)}
+
+
+def _text(html: str) -> str:
+    return re.sub(r"\s+", " ", re.sub(r"<[^>]+>", " ", html)).replace("&para;", "")
+
+
+def test_every_public_dvlora_name_has_a_rendered_docstring_with_its_arguments(tmp_path: Path) -> None:
+    import enum
+    import inspect
+
+    import dvlora
+
+    sections = _sections(_build_api_page(tmp_path))
+    for name in dvlora.__all__:
+        assert name in sections, f"dvlora.{name} is not on the API page"
+        section = sections[name]
+        contents = section[section.find('class="doc doc-contents'):]
+        paragraphs = [_text(p) for p in re.findall(r"<p>(.*?)</p>", contents, flags=re.DOTALL)]
+        assert any(len(p.split()) >= 5 for p in paragraphs), f"dvlora.{name} has no rendered docstring"
+        obj = getattr(dvlora, name)
+        if not callable(obj):
+            continue
+        text = _text(section)
+        first_line = re.sub(r":\w+:|`", "", inspect.getdoc(obj).splitlines()[0])
+        words = re.findall(r"[A-Za-z]{4,}", first_line)[:5]
+        assert all(word in text for word in words), f"dvlora.{name}: {first_line!r} not rendered"
+        if isinstance(obj, type) and issubclass(obj, enum.Enum):
+            assert all(member.name in text for member in obj), f"dvlora.{name}: members not rendered"
+            continue
+        # The object's own signature is the first one in its section (members' follow).
+        parameters = list(inspect.signature(obj).parameters)
+        signature = re.search(r'class="doc-signature highlight">(.*?)</div>', section, flags=re.DOTALL)
+        assert signature or not parameters, f"dvlora.{name}: no rendered signature"
+        for parameter in parameters:
+            assert re.search(rf"\b{parameter}\b", _text(signature.group(1))), (
+                f"dvlora.{name}: argument {parameter!r} is not in its rendered signature"
+            )
+
+
+def test_front_page_shows_the_readme_quickstart_commands() -> None:
+    readme = (ROOT / "README.md").read_text()
+    quickstart = readme[readme.index("## Quickstart") : readme.index("## Using dvlora")]
+    commands = re.findall(r"```bash\n(.*?)```", quickstart, flags=re.DOTALL)
+    index = (ROOT / "docs" / "index.md").read_text()
+    assert len(commands) == 2 and re.findall(r"```bash\n(.*?)```", index, flags=re.DOTALL) == commands
+
+
+# ---------------------------------------------------------------------------------- slow guides
+@pytest.mark.slow
+def test_guide_your_endoscope_runs(tmp_path: Path) -> None:
+    out = run_page(GUIDES / "your-endoscope.md", tmp_path, timeout=1800)
+    assert "learned fx fy cx cy:" in out
+    assert "depth map: (64, 96) point cloud: (6144, 3) coloured: True" in out
+    assert (tmp_path / "my-export" / "merged" / "my_scope.safetensors").is_file()
+    assert len(list((tmp_path / "depth").glob("*.ply"))) == 12 and (tmp_path / "depth" / "side_by_side.mp4").is_file()
+
+
+@pytest.mark.slow
+def test_guide_several_endoscopes_runs(tmp_path: Path) -> None:
+    out = run_page(GUIDES / "several-endoscopes.md", tmp_path, timeout=1800)
+    assert "adapters: ['scope_a', 'scope_b']" in out
+    assert "scope_a: 12 frames, same depth as infer --adapter scope_a: True" in out
+    assert "scope_b: 12 frames, same depth as infer --adapter scope_b: True" in out
+    assert "the adapters differ: True" in out
