@@ -75,6 +75,12 @@ def test_every_guide_is_tested_and_in_the_nav() -> None:
         assert any(lang in ("python", "bash") for lang, _ in blocks(GUIDES / page)), f"{page}: nothing executed"
 
 
+@pytest.mark.parametrize("page", SLOW_GUIDES)
+def test_slow_guides_compile(page: str) -> None:
+    """The default run at least parses the guides that only the slow tests execute."""
+    compile(page_script(GUIDES / page), page, "exec")
+
+
 def test_guide_adapt_a_vit_runs(tmp_path: Path) -> None:
     out = run_page(GUIDES / "adapt-a-vit.md", tmp_path, timeout=600)
     assert "adapted: 8 linears, e.g. ['blocks.0.mlp.fc1', 'blocks.0.mlp.fc2']" in out
