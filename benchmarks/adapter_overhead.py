@@ -12,7 +12,9 @@ Variants run interleaved (round robin) and the median per variant is reported, s
 the machine hit every variant alike. Targets: DV-LoRA ≤ 1.00× PEFT LoRA and ≤ 1.05× the frozen base;
 merged ≤ 1.01× base; merged + ConvNeck ≤ 1.05× base.
 
-    python benchmarks/adapter_overhead.py [--repeats 15] [--threads 2] [--device cpu]
+    python benchmarks/adapter_overhead.py [--repeats 15] [--threads 2] [--device cpu|cuda] [--dtype fp32|bf16]
+
+``--dtype bf16`` runs forward passes under bf16 autocast; CUDA work is synchronised around every timer.
 """
 
 from __future__ import annotations
@@ -31,6 +33,11 @@ from peft import LoraConfig, get_peft_model
 import dvlora
 
 HEIGHT, WIDTH, BATCH = 224, 280, 2
+DTYPES = {"fp32": None, "bf16": torch.bfloat16}
+
+
+def autocast(device: torch.device, dtype: torch.dtype | None):
+    return torch.autocast(device.type, dtype=dtype, enabled=dtype is not None)
 
 
 def vit(name: str, device: torch.device) -> torch.nn.Module:
@@ -38,14 +45,17 @@ def vit(name: str, device: torch.device) -> torch.nn.Module:
     return timm.create_model(name, pretrained=False, dynamic_img_size=True).to(device)
 
 
-def train_step_fn(model: torch.nn.Module, x: torch.Tensor, input_grad: bool) -> Callable[[], None]:
+def train_step_fn(
+    model: torch.nn.Module, x: torch.Tensor, input_grad: bool, dtype: torch.dtype | None = None
+) -> Callable[[], None]:
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-4) if params else None
     model.train()
 
     def step() -> None:
         inp = x.detach().requires_grad_(input_grad)
-        loss = model.forward_features(inp).float().square().mean()
+        with autocast(x.device, dtype):
+            loss = model.forward_features(inp).float().square().mean()
         if optimizer is not None:
             optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -55,11 +65,11 @@ def train_step_fn(model: torch.nn.Module, x: torch.Tensor, input_grad: bool) -> 
     return step
 
 
-def infer_fn(model: torch.nn.Module, x: torch.Tensor) -> Callable[[], None]:
+def infer_fn(model: torch.nn.Module, x: torch.Tensor, dtype: torch.dtype | None = None) -> Callable[[], None]:
     model.eval()
 
     def run() -> None:
-        with torch.inference_mode():
+        with torch.inference_mode(), autocast(x.device, dtype):
             model.forward_features(x)
 
     return run
@@ -90,15 +100,20 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    parser.add_argument("--dtype", choices=sorted(DTYPES), default="fp32", help="bf16: autocast around forward passes")
+    parser.add_argument("--size", nargs=2, type=int, default=[HEIGHT, WIDTH], metavar=("H", "W"),
+                        help="input size, multiples of 14 (default %(default)s)")
     args = parser.parse_args()
+    height, width = args.size
+    dtype = DTYPES[args.dtype]
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"# adapter_overhead on {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, device {device}"
+          f"{torch.get_num_threads()} threads, device {device}, {args.dtype}"
           + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
-    x = torch.randn(BATCH, 3, HEIGHT, WIDTH, device=device)
+    x = torch.randn(BATCH, 3, height, width, device=device)
 
     frozen = vit("vit_small_patch14_dinov2", device).requires_grad_(False)
     lora = get_peft_model(vit("vit_small_patch14_dinov2", device), LoraConfig(r=4, lora_alpha=4, target_modules=["fc1", "fc2"]))
@@ -106,18 +121,18 @@ def main() -> None:
     dv_lora_phase = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**dv_config))
     dv_vector_phase = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**dv_config))
     train = {
-        "frozen base (input grad)": train_step_fn(frozen, x, input_grad=True),
-        "PEFT LoRA r=4": train_step_fn(lora, x, input_grad=False),
+        "frozen base (input grad)": train_step_fn(frozen, x, input_grad=True, dtype=dtype),
+        "PEFT LoRA r=4": train_step_fn(lora, x, input_grad=False, dtype=dtype),
         "DV-LoRA r=4, lora phase": None,
         "DV-LoRA r=4, vector phase": None,
     }
     # The optimiser is built over every adapter tensor first (the documented rule), then the phase is set.
-    train["DV-LoRA r=4, lora phase"] = train_step_fn(dv_lora_phase, x, input_grad=False)
+    train["DV-LoRA r=4, lora phase"] = train_step_fn(dv_lora_phase, x, input_grad=False, dtype=dtype)
     dvlora.set_phase(dv_lora_phase, "lora")
-    train["DV-LoRA r=4, vector phase"] = train_step_fn(dv_vector_phase, x, input_grad=False)
+    train["DV-LoRA r=4, vector phase"] = train_step_fn(dv_vector_phase, x, input_grad=False, dtype=dtype)
     dvlora.set_phase(dv_vector_phase, "vector")
     t = measure(train, args.repeats, args.warmup, device)
-    print(f"\nViT-S/14 training step, {HEIGHT}x{WIDTH}, batch {BATCH} (median of {args.repeats}):")
+    print(f"\nViT-S/14 training step, {height}x{width}, batch {BATCH} (median of {args.repeats}):")
     for name, value in t.items():
         print(f"  {name:28s} {value * 1000:8.1f} ms")
     for phase in ("lora", "vector"):
@@ -132,13 +147,13 @@ def main() -> None:
         copy.deepcopy(base_b), dvlora.DVLoraConfig(r=4, init_weights=False, conv_neck_layers=[2, 5, 8, 11])
     ).merge_and_unload()
     infer = {
-        "ViT-S base": infer_fn(base_s, x),
-        "ViT-S merged DV-LoRA": infer_fn(merged_s, x),
-        "ViT-B base": infer_fn(base_b, x),
-        "ViT-B merged DV-LoRA + ConvNeck": infer_fn(merged_b, x),
+        "ViT-S base": infer_fn(base_s, x, dtype),
+        "ViT-S merged DV-LoRA": infer_fn(merged_s, x, dtype),
+        "ViT-B base": infer_fn(base_b, x, dtype),
+        "ViT-B merged DV-LoRA + ConvNeck": infer_fn(merged_b, x, dtype),
     }
     t = measure(infer, args.repeats, args.warmup, device)
-    print(f"\nInference, {HEIGHT}x{WIDTH}, batch {BATCH} (median of {args.repeats}):")
+    print(f"\nInference, {height}x{width}, batch {BATCH} (median of {args.repeats}):")
     for name, value in t.items():
         print(f"  {name:32s} {value * 1000:8.1f} ms")
     print(f"  ratio ViT-S merged / base            = {t['ViT-S merged DV-LoRA'] / t['ViT-S base']:.3f}  (target <= 1.01)")

@@ -57,6 +57,15 @@ def _check_pair(a: Tensor, name_a: str, b: Tensor, name_b: str) -> None:
         raise ValueError(f"{name_a} {tuple(a.shape)} and {name_b} {tuple(b.shape)} must have the same shape")
 
 
+def _box_mean_3x3(x: Tensor) -> Tensor:
+    """(B, C, H + 2, W + 2) -> (B, C, H, W) mean over 3x3 windows, as ``F.avg_pool2d(x, 3, 1)``.
+
+    Separable sums of shifted slices: several times faster than ``avg_pool2d`` on CPU, forward and backward.
+    """
+    rows = x[..., :, :-2] + x[..., :, 1:-1] + x[..., :, 2:]
+    return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
+
+
 @full_precision
 def ssim_loss(x: Tensor, y: Tensor) -> Tensor:
     """Per-pixel SSIM dissimilarity ``clamp((1 - SSIM(x, y)) / 2, 0, 1)`` on 3x3 windows.
@@ -72,13 +81,13 @@ def ssim_loss(x: Tensor, y: Tensor) -> Tensor:
         (B, C, H, W) loss per pixel and channel, 0 where x == y.
     """
     _check_pair(x, "x", y, "y")
-    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
-    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x = F.avg_pool2d(x, 3, 1)
-    mu_y = F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x**2
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y**2
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    c = x.shape[1]
+    # the five local means in one pass over a stacked, padded tensor
+    stacked = F.pad(torch.cat([x, y, x * x, y * y, x * y], dim=1), (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y, mean_xx, mean_yy, mean_xy = _box_mean_3x3(stacked).split(c, dim=1)
+    sigma_x = mean_xx - mu_x**2
+    sigma_y = mean_yy - mu_y**2
+    sigma_xy = mean_xy - mu_x * mu_y
     numerator = (2 * mu_x * mu_y + _SSIM_C1) * (2 * sigma_xy + _SSIM_C2)
     denominator = (mu_x**2 + mu_y**2 + _SSIM_C1) * (sigma_x + sigma_y + _SSIM_C2)
     return torch.clamp((1 - numerator / denominator) / 2, 0, 1)

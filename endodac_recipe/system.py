@@ -35,7 +35,14 @@ from endodac_recipe.losses import (
     position_loss,
 )
 from endodac_recipe.models import DepthNet, apply_dvlora, build_depth_net, load_depth_anything
-from endodac_recipe.models.lighting import AppearanceFlowNet, OpticalFlowNet, compute_lighting_terms, upsample_to
+from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
+from endodac_recipe.models.lighting import (
+    AppearanceFlowNet,
+    OpticalFlowNet,
+    compute_lighting_terms,
+    compute_lighting_terms_batched,
+    upsample_to,
+)
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
 
 Stage = Literal["flow", "main"]
@@ -95,6 +102,11 @@ class EndoDACSystem(nn.Module):
         position, transform: the optical-flow and appearance-flow networks, or None (lighting off).
         learn_intrinsics: warp with the predicted K (else the batch's K at scale 0).
         weights: loss weights; min_depth / max_depth: the disparity parameterisation.
+        batch_sources: call the pose and lighting networks once over all source frames (stacked along
+            the batch, BatchNorm per frame) instead of once per frame; same losses up to float rounding.
+        channels_last: feed the convolutional networks channels-last images; only with ``batch_sources``.
+            Off by default: on CPU (oneDNN) it changes some gradients by up to ~1 % relative to the
+            NCHW path, more than float rounding, so it stays an opt-in until that is understood.
     """
 
     def __init__(
@@ -108,6 +120,8 @@ class EndoDACSystem(nn.Module):
         weights: LossWeights = LossWeights(),
         min_depth: float = 0.1,
         max_depth: float = 150.0,
+        batch_sources: bool = True,
+        channels_last: bool = False,
     ) -> None:
         super().__init__()
         if (position is None) != (transform is None):
@@ -120,6 +134,8 @@ class EndoDACSystem(nn.Module):
         self.weights = weights
         self.min_depth = min_depth
         self.max_depth = max_depth
+        self.batch_sources = batch_sources
+        self.channels_last = channels_last and batch_sources
 
     @property
     def lighting(self) -> bool:
@@ -148,6 +164,18 @@ class EndoDACSystem(nn.Module):
         position = self.position if stage == "flow" else _NoGrad(self.position)
         transform = _NoGrad(self.transform) if stage == "flow" else self.transform
         target, target_aug = batch.frame(0), batch.frame(0, augmented=True)
+        if self.batch_sources:
+            sources = self._sources(batch)
+            return compute_lighting_terms_batched(
+                self.position,
+                self.transform,
+                target,
+                [batch.frame(f) for f in sources],
+                target_aug,
+                [batch.frame(f, augmented=True) for f in sources],
+                train_position=stage == "flow",
+                channels_last=self.channels_last,
+            )
         return [
             compute_lighting_terms(
                 position, transform, target, batch.frame(f), target_aug=target_aug, source_aug=batch.frame(f, augmented=True)
@@ -167,15 +195,10 @@ class EndoDACSystem(nn.Module):
         h, w = target.shape[-2:]
         disparities = self.depth(target_aug, mode="multiscale").disparities
         depths = [disp_to_depth(upsample_to(d, h, w), self.min_depth, self.max_depth)[1] for d in disparities]
-        warped: list[tuple[Tensor, ...]] = []
-        used_K = None
-        for f in self._sources(batch):
-            out = self.pose(batch.frame(f, augmented=True), target_aug)
-            # Each pair warps with its own predicted K (the reference reuses the (+1, 0) pair's K for both).
-            K, inv_K = (out.K, out.inv_K) if self.learn_intrinsics else (batch.K[:, 0], batch.inv_K[:, 0])
-            used_K = K
-            source = batch.frame(f)
-            warped.append(tuple(warp_image(source, depth, K, inv_K, out.T).image for depth in depths))
+        if self.batch_sources:
+            warped, used_K = self._reproject_batched(batch, target_aug, depths)
+        else:
+            warped, used_K = self._reproject(batch, target_aug, depths)
         reprojection = ReprojectionTerms(
             target_pyramid=image_pyramid(target), disparities=tuple(disparities), reprojected=tuple(warped)
         )
@@ -190,6 +213,44 @@ class EndoDACSystem(nn.Module):
             K=used_K.detach() if used_K is not None else None,
             warped=[w_[0].detach() for w_ in warped],
         )
+
+    def _reproject(
+        self, batch: TrainBatch, target_aug: Tensor, depths: list[Tensor]
+    ) -> tuple[list[tuple[Tensor, ...]], Optional[Tensor]]:
+        """Per source frame: pose (and K), then the source warped with each scale's depth."""
+        warped: list[tuple[Tensor, ...]] = []
+        used_K = None
+        for f in self._sources(batch):
+            out = self.pose(batch.frame(f, augmented=True), target_aug)
+            # Each pair warps with its own predicted K (the reference reuses the (+1, 0) pair's K for both).
+            K, inv_K = (out.K, out.inv_K) if self.learn_intrinsics else (batch.K[:, 0], batch.inv_K[:, 0])
+            used_K = K
+            source = batch.frame(f)
+            warped.append(tuple(warp_image(source, depth, K, inv_K, out.T).image for depth in depths))
+        return warped, used_K
+
+    def _reproject_batched(
+        self, batch: TrainBatch, target_aug: Tensor, depths: list[Tensor]
+    ) -> tuple[list[tuple[Tensor, ...]], Optional[Tensor]]:
+        """:meth:`_reproject` with one pose-net call and one warp per scale over all source frames."""
+        sources = self._sources(batch)
+        n, b = len(sources), target_aug.shape[0]
+        src_aug = torch.cat([batch.frame(f, augmented=True) for f in sources])
+        tgt_aug = torch.cat([target_aug] * n)
+        if self.channels_last:
+            src_aug = src_aug.contiguous(memory_format=torch.channels_last)
+            tgt_aug = tgt_aug.contiguous(memory_format=torch.channels_last)
+        with GroupedBatchNorm(self.pose, n) as stats:
+            out = self.pose(src_aug, tgt_aug)
+        apply_running_stats([stats.chunk_stats(i) for i in range(n)])
+        if self.learn_intrinsics:
+            K, inv_K = out.K, out.inv_K
+        else:
+            K, inv_K = batch.K[:, 0].repeat(n, 1, 1), batch.inv_K[:, 0].repeat(n, 1, 1)
+        source = torch.cat([batch.frame(f) for f in sources])
+        per_scale = [warp_image(source, depth.repeat(n, 1, 1, 1), K, inv_K, out.T).image for depth in depths]
+        warped = [tuple(image[i * b : (i + 1) * b] for image in per_scale) for i in range(n)]
+        return warped, K[(n - 1) * b :]
 
 
 # ------------------------------------------------------------------------------------ construction
@@ -228,8 +289,13 @@ def adapt_depth_net(net: DepthNet, config: TrainConfig) -> nn.Module:
     return model
 
 
-def build_system(config: TrainConfig, base: Optional[DepthNet] = None) -> EndoDACSystem:
-    """Every network of a run, with the run's seed (random encoders unless ``config.pose_weights``)."""
+def build_system(
+    config: TrainConfig, base: Optional[DepthNet] = None, *, batch_sources: bool = True, channels_last: bool = False
+) -> EndoDACSystem:
+    """Every network of a run, with the run's seed (random encoders unless ``config.pose_weights``).
+
+    ``batch_sources`` / ``channels_last``: see :class:`EndoDACSystem` (False, False is the per-frame path).
+    """
     base = base if base is not None else build_base_depth_net(config)
     with torch.random.fork_rng():
         torch.manual_seed(config.seed + 2)
@@ -249,4 +315,6 @@ def build_system(config: TrainConfig, base: Optional[DepthNet] = None) -> EndoDA
         weights=LossWeights(disparity_smoothness=config.disparity_smoothness),
         min_depth=config.min_depth,
         max_depth=config.max_depth,
+        batch_sources=batch_sources,
+        channels_last=channels_last,
     )

@@ -39,6 +39,7 @@ __all__ = [
     "OpticalFlowOutput",
     "UNetDecoder",
     "compute_lighting_terms",
+    "compute_lighting_terms_batched",
     "upsample_to",
 ]
 
@@ -285,3 +286,90 @@ def compute_lighting_terms(
         flow=forward.flow,
         occlusion_mask=mask,
     )
+
+
+def _stack(images: Sequence[Tensor], channels_last: bool) -> Tensor:
+    stacked = torch.cat(list(images))
+    return stacked.contiguous(memory_format=torch.channels_last) if channels_last else stacked
+
+
+def compute_lighting_terms_batched(
+    position_net: OpticalFlowNet,
+    transform_net: AppearanceFlowNet,
+    target: Tensor,
+    sources: Sequence[Tensor],
+    target_aug: Tensor,
+    sources_aug: Sequence[Tensor],
+    *,
+    train_position: bool,
+    occlusion_threshold: float = 0.95,
+    channels_last: bool = False,
+) -> list[LightingTerms]:
+    """:func:`compute_lighting_terms` for every source frame, each network called once over all frames.
+
+    Computes what one :func:`compute_lighting_terms` call per source frame computes (same values up to
+    float rounding, same BatchNorm running statistics afterwards), with the source frames stacked along
+    the batch: train-mode BatchNorm normalises each frame's chunk separately
+    (:class:`~endodac_recipe.models.batching.GroupedBatchNorm`) and its running statistics are updated in
+    the per-frame order (forward, reverse for frame 1, then frame 2, ...).
+
+    Args:
+        position_net, transform_net: the lighting networks.
+        target: (B, 3, H, W) un-augmented target; target_aug its colour-augmented version.
+        sources: N tensors (B, 3, H, W), the un-augmented source frames; sources_aug augmented.
+        train_position: True in the flow stage (the optical flow gets gradients, the appearance flow
+            none); False in the main stage (the reverse).
+        channels_last: run the convolutions on channels-last inputs (see :class:`~endodac_recipe.system.EndoDACSystem`).
+
+    Returns:
+        One :class:`~endodac_recipe.losses.LightingTerms` per source frame.
+    """
+    from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
+
+    n = len(sources)
+    b, _, h, w = check_shape(target, "target", ("B", 3, "H", "W"))
+    for i, (s, s_aug) in enumerate(zip(sources, sources_aug, strict=True)):
+        check_shape(s, f"sources[{i}]", (b, 3, h, w))
+        check_shape(s_aug, f"sources_aug[{i}]", (b, 3, h, w))
+    src_aug = _stack(sources_aug, channels_last)
+    tgt_aug = _stack([target_aug] * n, channels_last)
+    if train_position:
+        with GroupedBatchNorm(position_net, n) as fwd_stats:
+            forward_flow = position_net(src_aug, tgt_aug).flow
+        with torch.no_grad(), GroupedBatchNorm(position_net, n) as rev_stats:
+            reverse0 = position_net(tgt_aug, src_aug).flow[0]
+        # the per-frame path updates BatchNorm with frame i's forward pass, then its reverse pass
+        apply_running_stats(
+            [u for i in range(n) for u in (fwd_stats.chunk_stats(i), rev_stats.chunk_stats(i))]
+        )
+    else:
+        # frozen network in eval mode: one call for both directions of every frame
+        with torch.no_grad():
+            flows = position_net(torch.cat([src_aug, tgt_aug]), torch.cat([tgt_aug, src_aug])).flow
+        forward_flow = tuple(f[: n * b] for f in flows)
+        reverse0 = flows[0][n * b :]
+    source = torch.cat(list(sources))
+    target_n = torch.cat([target] * n)
+    registration = tuple(flow_warp(source, upsample_to(f, h, w)) for f in forward_flow)
+    mask = occlusion_mask_from_flow(upsample_to(reverse0, h, w), occlusion_threshold).mask.detach()
+    reg0 = registration[0].contiguous(memory_format=torch.channels_last) if channels_last else registration[0]
+    target_in = target_n.contiguous(memory_format=torch.channels_last) if channels_last else target_n
+    if train_position:
+        with torch.no_grad():
+            appearance_flow = transform_net(reg0, target_in).appearance_flow
+    else:
+        with GroupedBatchNorm(transform_net, n) as stats:
+            appearance_flow = transform_net(reg0, target_in).appearance_flow
+        apply_running_stats([stats.chunk_stats(i) for i in range(n)])
+    appearance = tuple(upsample_to(a, h, w) for a in appearance_flow)
+    refined = tuple(torch.clamp(target_n + a * mask, 0.0, 1.0) for a in appearance)
+    return [
+        LightingTerms(
+            registration=tuple(r[i * b : (i + 1) * b] for r in registration),
+            appearance_flow=tuple(a[i * b : (i + 1) * b] for a in appearance),
+            refined=tuple(r[i * b : (i + 1) * b] for r in refined),
+            flow=tuple(f[i * b : (i + 1) * b] for f in forward_flow),
+            occlusion_mask=mask[i * b : (i + 1) * b],
+        )
+        for i in range(n)
+    ]

@@ -1,0 +1,107 @@
+"""The batched training step (the default) computes what the per-frame step computes.
+
+Both paths start from the same weights and take one full step (flow stage, its backward and AdamW step,
+main stage, its backward) on the same tiny float32 batch. Losses, every gradient and the BatchNorm running
+statistics must agree: losses within rtol 1e-4, running statistics within rtol 1e-4 / atol 1e-6, each
+gradient tensor within a relative error ||g_fast - g_plain|| / ||g_plain|| <= 1e-3 (the optical-flow heads
+start near zero, so the encoders' gradients are tiny and carry float32 cancellation of ~1e-4 relative);
+that is the float rounding of differently blocked convolutions. A wrong BatchNorm grouping or frame order
+gives errors of order 1.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+from endodac_recipe.config import quickstart_config
+from endodac_recipe.data.samples import TrainBatch
+from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
+from endodac_recipe.system import build_system
+from endodac_recipe.training import build_optimizers
+
+
+def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0, -1, 1)) -> TrainBatch:
+    g = torch.Generator().manual_seed(7)
+    color = torch.rand(b, len(frame_ids), 3, h, w, generator=g)
+    jitter = (color * (0.8 + 0.4 * torch.rand(b, 1, 3, 1, 1, generator=g))).clamp(0, 1)
+    K = torch.tensor([[0.82 * w, 0, 0.5 * w, 0], [0, 1.02 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    K = K.expand(b, 4, 4, 4).clone()
+    return TrainBatch(frame_ids=frame_ids, color=color, color_aug=jitter, K=K, inv_K=torch.linalg.inv(K),
+                      intrinsics_known=True, index=torch.arange(b), names=[""] * b)
+
+
+def _step(system, config, batch):
+    main_opt, flow_opt = build_optimizers(system, config)
+    record = {}
+    if system.lighting:
+        system.set_stage_modes("flow")
+        out = system(batch, "flow")
+        flow_opt.zero_grad(set_to_none=True)
+        out.loss.backward()
+        record["flow_loss"] = out.breakdown.scalars()
+        record["flow_grads"] = {n: p.grad.clone() for n, p in system.named_parameters() if p.grad is not None}
+        flow_opt.step()
+    system.set_stage_modes("main")
+    out = system(batch, "main")
+    main_opt.zero_grad(set_to_none=True)
+    out.loss.backward()
+    record["main_loss"] = out.breakdown.scalars()
+    record["main_grads"] = {n: p.grad.clone() for n, p in system.named_parameters() if p.grad is not None}
+    record["K"] = out.K
+    record["buffers"] = {n: b.clone() for n, b in system.named_buffers() if "running" in n or "num_batches" in n}
+    return record
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, name: str) -> None:
+    error = float((b.double() - a.double()).norm() / a.double().norm().clamp_min(1e-30))
+    assert error <= 1e-3, f"{name}: relative error {error:.2e} > 1e-3"
+    assert b.shape == a.shape
+
+
+@pytest.mark.parametrize("lighting, intrinsics", [(True, "learn"), (False, "given")])
+def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics: str) -> None:
+    config = quickstart_config(output_dir=str(tmp_path / "run"), height=64, width=96, batch_size=2,
+                               lighting=lighting, intrinsics=intrinsics, warmup_steps=0)
+    plain = build_system(config, batch_sources=False, channels_last=False)
+    fast = build_system(config)
+    fast.load_state_dict(plain.state_dict())
+    assert fast.batch_sources and not plain.batch_sources
+    batch = _batch()
+    expected, got = _step(plain, config, batch), _step(fast, config, batch)
+    for stage in ("flow_loss", "main_loss") if lighting else ("main_loss",):
+        assert expected[stage].keys() == got[stage].keys()
+        for key, value in expected[stage].items():
+            assert got[stage][key] == pytest.approx(value, rel=1e-4, abs=1e-7), f"{stage} {key}"
+    for stage in ("flow_grads", "main_grads") if lighting else ("main_grads",):
+        assert expected[stage].keys() == got[stage].keys() and expected[stage]
+        for name, grad in expected[stage].items():
+            _close(grad, got[stage][name], name)
+    for name, value in expected["buffers"].items():
+        if value.is_floating_point():
+            torch.testing.assert_close(got["buffers"][name], value, rtol=1e-4, atol=1e-6, msg=lambda m: f"{name}: {m}")
+        else:
+            assert torch.equal(got["buffers"][name], value), name
+    _close(expected["K"], got["K"], "K")
+
+
+def test_grouped_batch_norm_equals_one_call_per_group() -> None:
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4), nn.ReLU(), nn.BatchNorm2d(4, momentum=None)).train()
+    reference = copy.deepcopy(net)
+    chunks = [torch.randn(2, 3, 8, 8) * (i + 1) + i for i in range(3)]
+    expected = torch.cat([reference(c) for c in chunks])
+    with GroupedBatchNorm(net, 3) as stats:
+        got = net(torch.cat(chunks))
+    # running statistics wait for apply_running_stats, so they are untouched here
+    assert torch.equal(net[1].running_mean, torch.zeros(4)) and int(net[1].num_batches_tracked) == 0
+    apply_running_stats([stats.chunk_stats(i) for i in range(3)])
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    for mine, theirs in zip(net.buffers(), reference.buffers()):
+        torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-6)
+    assert not any("forward" in vars(m) for m in net.modules())  # the patch is removed on exit
+    with pytest.raises(ValueError, match="equal groups"), GroupedBatchNorm(net, 4):
+        net(torch.cat(chunks))
