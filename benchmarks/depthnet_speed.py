@@ -14,6 +14,7 @@ processes on a shared CPU affects both sides alike.
     python benchmarks/depthnet_speed.py                       # vits and vitb, input 224 x 280
     python benchmarks/depthnet_speed.py --endodac-input 256 320   # also the reference's 256 x 320 frames
     python benchmarks/depthnet_speed.py --threads 1 --clock process  # steadier on a busy shared CPU
+    python benchmarks/depthnet_speed.py --device cuda --dtype bf16 --batch 64   # GPU (synchronised timers)
 """
 
 from __future__ import annotations
@@ -39,8 +40,17 @@ class Timing:
     iqr_ms: float
 
 
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def _interleaved(
-    fns: list[Callable[[], object]], rounds: int, warmup: int, clock: Callable[[], float] = time.perf_counter
+    fns: list[Callable[[], object]],
+    rounds: int,
+    warmup: int,
+    clock: Callable[[], float] = time.perf_counter,
+    device: torch.device = torch.device("cpu"),
 ) -> list[Timing]:
     for _ in range(warmup):
         for fn in fns:
@@ -48,8 +58,10 @@ def _interleaved(
     samples: list[list[float]] = [[] for _ in fns]
     for _ in range(rounds):
         for fn, out in zip(fns, samples):
+            _sync(device)
             start = clock()
             fn()
+            _sync(device)
             out.append((clock() - start) * 1e3)
     timings = []
     for s in samples:
@@ -89,14 +101,21 @@ def main(argv: list[str] | None = None) -> None:
         default="wall",
         help="wall: elapsed time; process: this process's CPU time, steadier on a shared machine with --threads 1",
     )
+    parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    parser.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32", help="bf16: autocast around the forward passes")
     args = parser.parse_args(argv)
+    if args.device == "cuda" and args.clock == "process":
+        parser.error("--clock process measures CPU time; use --clock wall with --device cuda")
+    device = torch.device(args.device)
+    dtype = torch.bfloat16 if args.dtype == "bf16" else None
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     vit_size = tuple(args.size)
 
     print(
-        f"DepthNet inference, CPU ({platform.processor() or platform.machine()}), torch {torch.__version__}, "
+        f"DepthNet inference, {args.device} ({torch.cuda.get_device_name(device) if device.type == 'cuda' else platform.processor() or platform.machine()}), "
+        f"{args.dtype}, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, batch {args.batch}, {args.clock} clock, median of {args.rounds} "
         f"interleaved runs after {args.warmup} warm-up"
     )
@@ -109,12 +128,13 @@ def main(argv: list[str] | None = None) -> None:
     torch.manual_seed(0)
     for encoder in args.encoders:
         plain = build_depth_net(encoder, vit_size=vit_size).eval()
-        merged = merged_endodac(plain)
-        images = torch.rand(args.batch, 3, *vit_size)
+        merged = merged_endodac(plain).to(device)
+        plain = plain.to(device)
+        images = torch.rand(args.batch, 3, *vit_size, device=device)
         cases = [("x".join(map(str, vit_size)), images)]
         if args.endodac_input is not None:
-            cases.append(("x".join(map(str, args.endodac_input)), torch.rand(args.batch, 3, *args.endodac_input)))
-        with torch.inference_mode():
+            cases.append(("x".join(map(str, args.endodac_input)), torch.rand(args.batch, 3, *args.endodac_input, device=device)))
+        with torch.inference_mode(), torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
             for label, endodac_images in cases:
                 da, ed, ed0 = _interleaved(
                     [
@@ -125,6 +145,7 @@ def main(argv: list[str] | None = None) -> None:
                     rounds=args.rounds,
                     warmup=args.warmup,
                     clock=clock,
+                    device=device,
                 )
                 print(
                     f"{encoder:<8}{label:>10}{da.median_ms:>12.1f} ±{da.iqr_ms:<4.1f}"

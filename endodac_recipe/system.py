@@ -16,11 +16,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal, Optional
 
-import dvlora
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+import dvlora
 from endodac_recipe.config import TrainConfig
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.geometry import disp_to_depth, warp_image
@@ -34,7 +34,12 @@ from endodac_recipe.losses import (
     main_loss_without_lighting,
     position_loss,
 )
-from endodac_recipe.models import DepthNet, apply_dvlora, build_depth_net, load_depth_anything
+from endodac_recipe.models import (
+    DepthNet,
+    apply_dvlora,
+    build_depth_net,
+    load_depth_anything,
+)
 from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
 from endodac_recipe.models.lighting import (
     AppearanceFlowNet,

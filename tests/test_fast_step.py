@@ -82,7 +82,7 @@ def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics
             _close(grad, got[stage][name], name)
     for name, value in expected["buffers"].items():
         if value.is_floating_point():
-            torch.testing.assert_close(got["buffers"][name], value, rtol=1e-4, atol=1e-6, msg=lambda m: f"{name}: {m}")
+            torch.testing.assert_close(got["buffers"][name], value, rtol=1e-4, atol=1e-6, msg=lambda m, name=name: f"{name}: {m}")
         else:
             assert torch.equal(got["buffers"][name], value), name
     _close(expected["K"], got["K"], "K")

@@ -29,12 +29,15 @@ from torch import Tensor
 
 from endodac_recipe.geometry import check_shape, flow_warp, occlusion_mask_from_flow
 from endodac_recipe.losses import LightingTerms
-from endodac_recipe.models.pose_intrinsics import RESNET18_CHANNELS, build_resnet18_encoder
+from endodac_recipe.models.pose_intrinsics import (
+    RESNET18_CHANNELS,
+    build_resnet18_encoder,
+)
 
 __all__ = [
+    "DECODER_CHANNELS",
     "AppearanceFlowNet",
     "AppearanceFlowOutput",
-    "DECODER_CHANNELS",
     "OpticalFlowNet",
     "OpticalFlowOutput",
     "UNetDecoder",
