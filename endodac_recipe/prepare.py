@@ -6,12 +6,17 @@ Subcommands:
   depth, pose and intrinsics) and print the generation speed in frames/s.
 * ``scared --raw DIR --output DIR [--splits DIR]``: convert the raw SCARED release (rgb.mp4 stacked
   stereo, scene_points and frame_data archives) and export ``gt_depths.npz`` / ``gt_poses_*.npz``.
+* ``foundation --output DIR [--encoder vits] [--steps N] [--seed S]``: build the synthetic foundation
+  model (:mod:`endodac_recipe.foundation`), the stand-in for Depth Anything's pretraining: an
+  official-layout Depth Anything ``.pth`` and ResNet-18 encoder weights for ``--pose-weights``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
+import typing
 from collections.abc import Sequence
 
 from .data.errors import DataError
@@ -75,7 +80,32 @@ def build_parser() -> argparse.ArgumentParser:
     sca.add_argument("--splits", default=None, help="copy split files from here (AF-SfMLearner splits/endovis)")
     sca.add_argument("--no-export", action="store_true", help="do not write gt_depths.npz / gt_poses_*.npz")
     sca.add_argument("--overwrite", action="store_true", help="replace keyframe folders that exist")
+    _add_foundation_parser(sub)
     return parser
+
+
+def _add_foundation_parser(sub: argparse._SubParsersAction) -> None:
+    from .foundation_options import FoundationConfig
+
+    fnd = sub.add_parser(
+        "foundation",
+        help="build the synthetic foundation model (Depth Anything stand-in)",
+        description="Render a source domain of synthetic endoscopy, train a DepthNet ViT + Depth Anything's DPT "
+        "head on its exact depth with the affine-invariant loss, and write it as an official Depth Anything .pth "
+        "(load it with train --weights FILE --version V), plus ResNet-18 encoder weights (train --pose-weights "
+        "FILE). A finished foundation is reused; an interrupted one resumes.",
+    )
+    fnd.add_argument("--output", required=True, help="folder for the foundation (source data, weights, state)")
+    for f in dataclasses.fields(FoundationConfig):
+        kind = {"int": int, "float": float}.get(str(f.type))
+        choices = typing.get_args(typing.get_type_hints(FoundationConfig)[f.name]) or None
+        fnd.add_argument(
+            "--" + f.name.replace("_", "-"),
+            type=kind or str,
+            choices=choices,
+            default=f.default,
+            help=f"{f.metadata.get('help', '')} (default %(default)s)",
+        )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -101,6 +131,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"wrote {report.frames} frames ({config.width}x{config.height}, {len(report.folders)} sequences) to "
                 f"{report.root} in {report.seconds:.1f} s: {report.frames_per_second:.1f} frames/s"
             )
+        elif args.command == "foundation":
+            _build_foundation(args)
         else:
             report = prepare_scared(
                 args.raw, args.output, splits_dir=args.splits, export=not args.no_export, overwrite=args.overwrite
@@ -108,10 +140,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"wrote {len(report.keyframes)} keyframes, {report.frames} frames to {report.output}")
             for path in report.split_files + report.exports:
                 print(f"  {path}")
-    except (DataError, ValueError) as exc:
+    except (DataError, ValueError, FileExistsError, FloatingPointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0
+
+
+def _build_foundation(args: argparse.Namespace) -> None:
+    from .foundation import build_foundation
+    from .foundation_options import FoundationConfig
+
+    names = [f.name for f in dataclasses.fields(FoundationConfig)]
+    config = FoundationConfig(**{name: getattr(args, name) for name in names})
+    found = build_foundation(args.output, config, progress=True)
+    zero_shot, floor = found.source_zero_shot["abs_rel"], found.source_floor["abs_rel"]
+    print(
+        f"foundation in {found.root} ({found.seconds / 60:.1f} min): zero-shot Abs Rel {zero_shot:.3f} on the "
+        f"source test frames (constant floor {floor:.3f})\n"
+        f"  train with: --weights {found.weights} --version {config.version} --backbone {config.encoder} "
+        f"--pose-weights {found.pose_weights}"
+    )
 
 
 if __name__ == "__main__":

@@ -1,0 +1,388 @@
+"""EndoDAC's experiment on a machine without downloads: foundation, adaptation rows, one table.
+
+``python benchmarks/paper_tables.py --preset smoke|cpu|gpu --output DIR``
+
+1. builds (or reuses) the synthetic foundation (``python -m endodac_recipe.prepare foundation``):
+   a source domain of synthetic endoscopy, a DepthNet ViT + Depth Anything's DPT head trained on its
+   exact depth with the affine-invariant loss, written as an official Depth Anything ``.pth``, and
+   ResNet-18 encoder weights for the Pose-Intrinsics and lighting nets;
+2. renders the target domain (another endoscope: other intrinsics, vignetting, light fall-off,
+   highlights, textures, noise);
+3. runs every row of EndoDAC's Table 1 / Table 2 that can exist here, each self-supervised on the
+   same target training video, same steps, same seed, DV-LoRA warm-up scaled to the step budget
+   (the paper's 5000 of about 38,000 steps, 13 %), networks from the foundation's files:
+
+   ``constant`` (a constant depth, median-scaled: the floor), ``zero_shot`` (the foundation's own head),
+   ``full`` (full fine-tuning), ``lora`` (u = v = 1 frozen, ConvNeck and multi-scale decoders kept:
+   ablation (i) of Table 2), ``dvlora`` (DV-LoRA without ConvNeck: ablation (ii)), ``endodac`` (the
+   paper's model), ``endodac_no_lighting`` and ``endodac_given_intrinsics`` (ablations);
+4. writes ``DIR/paper_tables.json``, ``DIR/paper_tables.md`` (the paper's column order) and
+   ``DIR/paper_tables.png`` (one target test frame, its ground truth and each row's depth; Abs Rel
+   per row).
+
+Every finished row is kept in ``DIR/rows/<variant>-s<seed>.json`` and reused, so an interrupted run
+continues where it stopped. Depth metrics use the evaluator's protocol (median scaling, caps) on the
+target test split; ATE is the 5-frame snippet ATE averaged over the two target pose sequences.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run from a checkout without installing
+    sys.path.insert(0, str(ROOT))
+
+from endodac_recipe.config import TrainConfig  # noqa: E402
+from endodac_recipe.data import ensure_synthetic_dataset, synthetic_domain  # noqa: E402
+from endodac_recipe.data.scared import ScaredDepthEvalDataset  # noqa: E402
+from endodac_recipe.evaluation import evaluate_model, predict_scaled_disparity  # noqa: E402
+from endodac_recipe.exporting import model_of_run  # noqa: E402
+from endodac_recipe.foundation import Foundation, FoundationConfig, build_foundation, zero_shot_summaries  # noqa: E402
+from endodac_recipe.metrics import DepthProtocol  # noqa: E402
+from endodac_recipe.models import load_depth_anything, parameter_breakdown  # noqa: E402
+from endodac_recipe.training import train  # noqa: E402
+
+VARIANTS = ("constant", "zero_shot", "full", "lora", "dvlora", "endodac", "endodac_no_lighting",
+            "endodac_given_intrinsics")
+TRAINED = VARIANTS[2:]
+#: Where the paper's expectation is tested with more than one seed (when the preset has several).
+MULTI_SEED = ("zero_shot", "lora", "endodac")
+METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
+INTRINSICS = ("fx", "fy", "cx", "cy")
+#: EndoDAC trains 20 epochs of SCARED (about 38,000 steps at batch 8) with a 5000-step warm-up.
+WARMUP_FRACTION = 5000 / 38000
+
+
+@dataclass
+class Preset:
+    """Sizes of one experiment. ``steps`` is the optimiser-step budget of every trained row."""
+
+    foundation: FoundationConfig
+    target_frames: int
+    steps: int
+    batch_size: int
+    lr: float
+    seeds: tuple[int, ...]
+    target_seed: int = 1000
+    num_workers: int = 1
+    mixed_precision: str = "no"
+    notes: str = ""
+
+
+PRESETS: dict[str, Preset] = {
+    # A few minutes on 2 CPU cores: proves the pipeline, not the paper.
+    "smoke": Preset(
+        foundation=FoundationConfig(height=64, width=96, frames=90, steps=12, pose_steps=6, batch_size=4,
+                                    checkpoint_every=50),
+        target_frames=90, steps=3, batch_size=2, lr=2e-4, seeds=(0,), num_workers=0,
+        notes="pipeline check only; numbers mean nothing at 3 steps",
+    ),
+    # About an hour on 2 CPU cores.
+    "cpu": Preset(
+        foundation=FoundationConfig(height=128, width=160, frames=600, steps=500, pose_steps=150, batch_size=8),
+        target_frames=300, steps=150, batch_size=4, lr=2e-4, seeds=(0,),
+    ),
+    # The paper's sizes for one GPU: ViT-B at 224x280 (frames 256x320), thousands of steps.
+    "gpu": Preset(
+        foundation=FoundationConfig(encoder="vitb", height=256, width=320, frames=6000, steps=8000,
+                                    pose_steps=2000, batch_size=16, checkpoint_every=500),
+        target_frames=2400, steps=4000, batch_size=8, lr=1e-4, seeds=(0, 1), num_workers=4,
+        mixed_precision="bf16",
+    ),
+}
+
+
+# ----------------------------------------------------------------------------- one row
+def row_config(variant: str, preset: Preset, foundation: Foundation, target: Path, run_dir: Path, seed: int) -> TrainConfig:
+    """The training options of a trained row: everything equal but what the variant names."""
+    f = foundation.config
+    values: dict[str, Any] = dict(
+        output_dir=str(run_dir), data="synthetic", data_path=str(target), backbone=f.encoder, version=f.version,
+        weights=str(foundation.weights), pose_weights=str(foundation.pose_weights), height=f.height, width=f.width,
+        epochs=10_000, max_steps=preset.steps, lr_step_epochs=10_000, batch_size=preset.batch_size,
+        num_workers=preset.num_workers, lr=preset.lr, flow_lr=preset.lr,
+        warmup_steps=max(1, round(WARMUP_FRACTION * preset.steps)), seed=seed, mixed_precision=preset.mixed_precision,
+        checkpoint_every=max(preset.steps, 1), log_every=max(1, preset.steps // 10), evaluate=False, export=False,
+    )
+    values.update({
+        "full": dict(adapter="full"),
+        "lora": dict(adapter="lora"),
+        "dvlora": dict(conv_neck=False),
+        "endodac": {},
+        "endodac_no_lighting": dict(lighting=False),
+        "endodac_given_intrinsics": dict(intrinsics="given"),
+    }[variant])
+    return TrainConfig(**values)
+
+
+def _depth_maps(predict, frame: torch.Tensor) -> np.ndarray:
+    return predict(frame[None]).float()[0].numpy()
+
+
+@torch.no_grad()
+def _inference_ms(predict, frame: torch.Tensor, repeats: int = 5) -> float:
+    predict(frame[None])  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        predict(frame[None])
+        times.append(time.perf_counter() - start)
+    return 1000 * statistics.median(times)
+
+
+def _untrained_row(variant: str, foundation: Foundation, target: Path, frame: torch.Tensor) -> dict[str, Any]:
+    f = foundation.config
+    net = load_depth_anything(foundation.weights, version=f.version, vit_size=f.vit_size).eval()
+    zero_shot, floor = zero_shot_summaries(net, target, f.height, f.width)
+    summary = zero_shot if variant == "zero_shot" else floor
+    if variant == "zero_shot":
+        def predict(x):
+            return 1.0 / net(x, mode="zero_shot").depth.clamp(min=1e-6)  # relative depth, before median scaling
+        ms = _inference_ms(predict, frame)
+    else:
+        def predict(x):
+            return torch.ones(x.shape[0], x.shape[-2], x.shape[-1])
+        ms = 0.0
+    return {"variant": variant, **summary.errors.to_dict(), "ate": None,
+            "intrinsics_error_pct": None, "trainable_params": 0, "train_ms_per_step": None,
+            "inference_ms_per_frame": ms, "depth_map": _depth_maps(predict, frame).tolist()}
+
+
+def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
+                 frame: torch.Tensor) -> dict[str, Any]:
+    config = row_config(variant, preset, foundation, target, out / "runs" / f"{variant}-s{seed}", seed)
+    result = train(config, quiet=True)
+    model = model_of_run(result.system, config, result.run_dir)
+    report = evaluate_model(model, "synthetic", target, result.run_dir, label=variant, quiet=True)
+    depth = report.results.depth[0]
+    ate = [p.ate_mean for p in report.results.pose]
+    k = report.results.intrinsics
+    if config.adapter == "full":
+        trainable = sum(p.numel() for p in model.depth.parameters())
+    else:
+        trainable = parameter_breakdown(model.depth).warmup_trainable
+
+    def predict(x):
+        return 1.0 / predict_scaled_disparity(model, x)
+
+    return {"variant": variant, **depth.errors.to_dict(), "ate": float(np.mean(ate)) if ate else None,
+            "intrinsics_error_pct": dict(zip(INTRINSICS, k.percentage_error)) if k and k.percentage_error and
+            config.intrinsics == "learn" else None,
+            "learned_intrinsics": dict(zip(INTRINSICS, k.mean)) if k else None,
+            "trainable_params": int(trainable), "train_ms_per_step": 1000 * result.seconds / max(1, result.steps),
+            "steps": result.steps, "photometric_start": result.photometric_start,
+            "photometric_end": result.photometric_end,
+            "inference_ms_per_frame": _inference_ms(predict, frame), "depth_map": _depth_maps(predict, frame).tolist()}
+
+
+def run_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
+            frame: torch.Tensor) -> dict[str, Any]:
+    """One row for one seed, reused from ``out/rows`` when it already finished."""
+    path = out / "rows" / f"{variant}-s{seed}.json"
+    if path.is_file():
+        return json.loads(path.read_text())
+    torch.manual_seed(seed)
+    if variant in TRAINED:
+        row = _trained_row(variant, preset, foundation, target, out, seed, frame)
+    else:
+        row = _untrained_row(variant, foundation, target, frame)
+    row["seed"] = seed
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(row))
+    return row
+
+
+# ----------------------------------------------------------------------------- aggregation and reports
+def aggregate(variant: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean over seeds (std beside it when there are several); the first seed's depth map for the figure."""
+    row: dict[str, Any] = {"variant": variant, "seeds": [r["seed"] for r in runs]}
+    for key in (*METRICS, "ate", "trainable_params", "train_ms_per_step", "inference_ms_per_frame"):
+        values = [r[key] for r in runs if r.get(key) is not None]
+        row[key] = float(np.mean(values)) if values else None
+        if len(values) > 1 and key in (*METRICS, "ate"):
+            row[f"{key}_std"] = float(np.std(values, ddof=1))
+    errors = [r["intrinsics_error_pct"] for r in runs if r.get("intrinsics_error_pct")]
+    row["intrinsics_error_pct"] = {k: float(np.mean([e[k] for e in errors])) for k in INTRINSICS} if errors else None
+    learned = [r["learned_intrinsics"] for r in runs if r.get("learned_intrinsics")]
+    row["learned_intrinsics"] = {k: float(np.mean([e[k] for e in learned])) for k in INTRINSICS} if learned else None
+    row["runs"] = [{k: v for k, v in r.items() if k != "depth_map"} for r in runs]
+    return row
+
+
+def _cell(row: dict[str, Any], key: str, digits: int = 3) -> str:
+    value = row.get(key)
+    if value is None:
+        return "-"
+    text = f"{value:.{digits}f}"
+    std = row.get(f"{key}_std")
+    return f"{text} ± {std:.{digits}f}" if std is not None else text
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The table in EndoDAC's column order, then the expectations checked."""
+    lines = [
+        f"# EndoDAC's tables on synthetic endoscopy ({result['preset']} preset)",
+        "",
+        f"Machine: {result['machine']}; {result['minutes']:.1f} minutes; {result['steps']} steps per trained row, "
+        f"seeds {result['seeds']}. Target domain: {result['target']['description']}",
+        "",
+        "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | δ<1.25 | ATE | fx % | fy % | cx % | cy % | Train. (M) | train ms/step | infer ms/frame |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in result["rows"]:
+        k = row.get("intrinsics_error_pct") or {}
+        cells = [row["variant"], *(_cell(row, m) for m in METRICS), _cell(row, "ate", 4),
+                 *(f"{k[n]:.1f}" if n in k else "-" for n in INTRINSICS),
+                 f"{row['trainable_params'] / 1e6:.2f}" if row.get("trainable_params") else "0",
+                 _cell(row, "train_ms_per_step", 0), _cell(row, "inference_ms_per_frame", 1)]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", result["protocol"], "", "## The paper's expectations", ""]
+    lines += [f"- {'holds' if ok else 'does not hold'}: {text}" for text, ok in result["expectations"]]
+    return "\n".join(lines) + "\n"
+
+
+def expectations(rows: dict[str, dict[str, Any]]) -> list[tuple[str, bool]]:
+    """The orderings EndoDAC reports (Tables 1-3), each checked on Abs Rel (lower is better)."""
+    a = {v: r["abs_rel"] for v, r in rows.items()}
+    checks = []
+    if "zero_shot" in a and "constant" in a:
+        checks.append(("zero_shot beats the constant floor", a["zero_shot"] < a["constant"]))
+    for v in TRAINED:
+        if v in a and "zero_shot" in a:
+            checks.append((f"{v} beats zero_shot", a[v] < a["zero_shot"]))
+    for v in ("lora", "dvlora", "full"):
+        if v in a and "endodac" in a:
+            checks.append((f"endodac beats {v}", a["endodac"] < a[v]))
+    k = (rows.get("endodac") or {}).get("intrinsics_error_pct")
+    if k:
+        worst = max(k.values())
+        checks.append((f"endodac's learned intrinsics within 5 % of the truth (worst {worst:.1f} %)", worst < 5.0))
+    return checks
+
+
+def figure(path: Path, frame: torch.Tensor, gt: np.ndarray, maps: dict[str, np.ndarray], rows: list[dict[str, Any]]) -> None:
+    """One target test frame, its ground truth, each row's depth (median-scaled to the GT); Abs Rel per row."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    valid = gt > 0
+    lo, hi = np.percentile(gt[valid], [2, 98])
+    panels = [("input frame", None), ("ground truth", gt)]
+    for row in rows:
+        d = np.asarray(maps[row["variant"]], dtype=np.float64)
+        if d.shape != gt.shape:
+            d = torch.nn.functional.interpolate(torch.from_numpy(d)[None, None], size=gt.shape, mode="bilinear",
+                                                align_corners=False)[0, 0].numpy()
+        d = d * np.median(gt[valid]) / max(np.median(d[valid]), 1e-12)
+        panels.append((f"{row['variant']}\nAbs Rel {row['abs_rel']:.3f}", d))
+    cols = 5
+    grid_rows = (len(panels) + cols - 1) // cols
+    fig = plt.figure(figsize=(3.2 * cols, 2.8 * grid_rows + 3.2), constrained_layout=True)
+    spec = fig.add_gridspec(grid_rows + 1, cols, height_ratios=[1] * grid_rows + [1.2])
+    for i, (title, data) in enumerate(panels):
+        ax = fig.add_subplot(spec[i // cols, i % cols])
+        if data is None:
+            ax.imshow(frame.permute(1, 2, 0).numpy())
+        else:
+            shown = ax.imshow(data, cmap="magma_r", vmin=lo, vmax=hi)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.colorbar(shown, ax=fig.axes, shrink=0.6, label="depth (mm), median-scaled")
+    ax = fig.add_subplot(spec[grid_rows, :])
+    names = [r["variant"] for r in rows]
+    values = [r["abs_rel"] for r in rows]
+    errors = [r.get("abs_rel_std") or 0.0 for r in rows]
+    colours = ["#999999" if n == "constant" else "#4c72b0" if n == "zero_shot" else "#dd8452" for n in names]
+    ax.bar(names, values, yerr=errors, color=colours)
+    ax.set_ylabel("Abs Rel (lower is better)")
+    ax.tick_params(axis="x", labelsize=8, rotation=20)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- the command
+def machine() -> str:
+    if torch.cuda.is_available():
+        return f"{torch.cuda.get_device_name(0)}, torch {torch.__version__}"
+    return f"{platform.machine()} CPU, {torch.get_num_threads()} threads, torch {torch.__version__}"
+
+
+def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, seeds: Optional[tuple[int, ...]] = None,
+        progress: bool = True) -> dict[str, Any]:
+    """Build or reuse every part and write the three files; returns the JSON content."""
+    preset = PRESETS[preset_name]
+    seeds = seeds or preset.seeds
+    start = time.perf_counter()
+    output.mkdir(parents=True, exist_ok=True)
+    foundation = build_foundation(output / "foundation", preset.foundation, progress=progress)
+    f = preset.foundation
+    target_config = synthetic_domain("target", num_frames=preset.target_frames, width=f.width, height=f.height,
+                                     seed=preset.target_seed)
+    target = ensure_synthetic_dataset(output / "target", target_config)
+    test = ScaredDepthEvalDataset(target, height=f.height, width=f.width, split="test", intrinsics_from_frame_data=True)
+    sample = test[0]
+    per_variant: dict[str, list[dict[str, Any]]] = {}
+    for variant in variants:
+        variant_seeds = seeds if variant in MULTI_SEED else seeds[:1]
+        for seed in variant_seeds:
+            if progress:
+                print(f"[{time.perf_counter() - start:7.0f} s] {variant} (seed {seed})", flush=True)
+            per_variant.setdefault(variant, []).append(run_row(variant, preset, foundation, target, output, seed, sample.image))
+    rows = [aggregate(v, runs) for v, runs in per_variant.items()]
+    maps = {v: np.asarray(runs[0]["depth_map"]) for v, runs in per_variant.items()}
+    protocol = DepthProtocol("synthetic", "test", *test.depth_cap_mm).describe()
+    result = {
+        "preset": preset_name,
+        "machine": machine(),
+        "minutes": (time.perf_counter() - start) / 60,
+        "steps": preset.steps,
+        "seeds": list(seeds),
+        "foundation": {"config": foundation.config.to_dict(), "source_zero_shot": foundation.source_zero_shot,
+                       "source_floor": foundation.source_floor, "minutes": foundation.seconds / 60},
+        "target": {"config": target_config.to_dict(), "frames_test": len(test),
+                   "description": _describe_target(target_config, foundation)},
+        "protocol": "Depth: " + protocol + ". ATE: 5-frame snippets, mean over the two target pose sequences.",
+        "rows": rows,
+    }
+    result["expectations"] = expectations({r["variant"]: r for r in rows})
+    (output / "paper_tables.json").write_text(json.dumps(result, indent=2) + "\n")
+    (output / "paper_tables.md").write_text(markdown(result))
+    figure(output / "paper_tables.png", sample.image, sample.depth_gt.numpy(), maps, rows)
+    return result
+
+
+def _describe_target(target, foundation: Foundation) -> str:
+    s = foundation.config.source_config()
+    return (f"{target.num_frames} frames; intrinsics fx {target.fx:.3f} fy {target.fy:.3f} cx {target.cx:.3f} "
+            f"cy {target.cy:.3f} (source: {s.fx:.3f} {s.fy:.3f} {s.cx:.3f} {s.cy:.3f}).")
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="smoke")
+    parser.add_argument("--output", required=True, type=Path, help="Folder for the foundation, data, runs and tables.")
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=None, help="Training seeds (default: the preset's).")
+    args = parser.parse_args(argv)
+    result = run(args.preset, args.output, tuple(args.variants), tuple(args.seeds) if args.seeds else None)
+    print(markdown(result))
+    print(f"wrote {args.output / 'paper_tables.json'}, .md and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
