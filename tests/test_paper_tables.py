@@ -1,0 +1,43 @@
+"""The paper-tables benchmark end to end at its smoke size (slow: a few minutes on 2 CPU cores)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
+    out = tmp_path / "tables"
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "--preset", "smoke",
+                    "--output", str(out)], check=True, timeout=900)
+    result = json.loads((out / "paper_tables.json").read_text())
+    assert result["preset"] == "smoke" and result["machine"] and result["minutes"] > 0
+    variants = [row["variant"] for row in result["rows"]]
+    assert variants == ["constant", "zero_shot", "full", "lora", "dvlora", "endodac", "endodac_no_lighting",
+                        "endodac_given_intrinsics"]
+    for row in result["rows"]:
+        for key in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"):
+            assert math.isfinite(row[key]), (row["variant"], key)
+        if row["variant"] not in ("constant", "zero_shot"):
+            assert math.isfinite(row["ate"]) and row["trainable_params"] > 0
+    rows = {row["variant"]: row for row in result["rows"]}
+    assert set(rows["endodac"]["intrinsics_error_pct"]) == {"fx", "fy", "cx", "cy"}
+    assert rows["endodac_given_intrinsics"]["intrinsics_error_pct"] is None  # nothing was learned
+    assert rows["full"]["trainable_params"] > 10 * rows["endodac"]["trainable_params"]
+    markdown = (out / "paper_tables.md").read_text()
+    assert "| endodac |" in markdown and "Abs Rel" in markdown
+    png = (out / "paper_tables.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    # A second call reuses every finished part (foundation, data, rows) instead of training again.
+    again = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "--preset", "smoke",
+                            "--output", str(out)], check=True, timeout=300, capture_output=True, text=True)
+    assert json.loads((out / "paper_tables.json").read_text())["rows"][5]["abs_rel"] == rows["endodac"]["abs_rel"]
+    assert "foundation depth" not in again.stderr  # no training progress bar the second time
