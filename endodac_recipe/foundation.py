@@ -136,7 +136,7 @@ def _train_loop(
     """AdamW with warm-up + cosine decay and gradient clipping, checkpointed every N steps."""
     params = [p for m in modules.values() for p in m.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
-    options = {"stage": name, **config.to_dict()}
+    options = {"stage": name, **config.to_dict(), "source": config.source_config().to_dict()}
     start = _resumable(state_path, options, modules, optimizer)
     for m in modules.values():
         m.train()
@@ -255,7 +255,11 @@ def _metrics(summary: DepthSummary) -> dict[str, float]:
 
 
 def read_foundation(root: Path | str) -> Optional[Foundation]:
-    """The finished foundation in ``root``, or None."""
+    """The finished foundation in ``root``, or None.
+
+    Raises:
+        FileExistsError: it was trained on a source domain the generator no longer renders.
+    """
     root = Path(root)
     manifest = root / MANIFEST_NAME
     if not manifest.is_file():
@@ -264,6 +268,11 @@ def read_foundation(root: Path | str) -> Optional[Foundation]:
     if data.get("format") != FOUNDATION_FORMAT:
         return None
     config = FoundationConfig(**data["config"])
+    if data.get("source_config") != config.source_config().to_dict():
+        raise FileExistsError(
+            f"{root} holds a foundation trained on another source domain (the synthetic generator changed since); "
+            "delete it or choose another --output."
+        )
     return Foundation(root=root, weights=root / data["weights"], pose_weights=root / data["pose_weights"],
                       source_data=root / data["source_data"], config=config,
                       source_zero_shot=data["source_zero_shot"], source_floor=data["source_floor"],
@@ -299,6 +308,7 @@ def build_foundation(root: Path | str, config: FoundationConfig | None = None, *
     manifest = {
         "format": FOUNDATION_FORMAT,
         "config": config.to_dict(),
+        "source_config": config.source_config().to_dict(),
         "weights": weights.name,
         "pose_weights": pose_weights.name,
         "source_data": str(source.relative_to(root)) if source.is_relative_to(root) else str(source),
