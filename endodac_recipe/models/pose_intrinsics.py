@@ -127,7 +127,8 @@ def load_resnet18_weights(encoder: nn.Module, path: str | os.PathLike[str], in_c
                 f"{path}: conv1.weight has shape {tuple(conv1.shape)}; expected 3 input channels "
                 f"(an ImageNet model) or {in_chans}"
             )
-        state["conv1.weight"] = adapt_input_conv(in_chans, conv1)
+        if conv1.shape[1] != in_chans:  # timm's adapt_input_conv only converts from 3 channels
+            state["conv1.weight"] = adapt_input_conv(in_chans, conv1)
     expected = encoder.state_dict()
     # old torchvision files predate BatchNorm's counter; load_state_dict fills it in
     missing = sorted(k for k in expected if k not in state and not k.endswith("num_batches_tracked"))
