@@ -202,7 +202,7 @@ def train_pose_encoder(config: FoundationConfig, source: Path, state_dir: Path, 
     """Train a Pose-Intrinsics net's ResNet-18 to regress the exact relative source poses; returns its encoder.
 
     Only the encoder is kept (the stand-in for ImageNet features); the decoders of a real run start
-    afresh. Targets are normalised by their standard deviations, so the loss does not depend on units.
+    afresh. Targets are normalised by their root mean squares, so the loss does not depend on units.
     """
     dataset = ScaredPosePairDataset(source, height=config.height, width=config.width,
                                     sequence=str(_pose_split(state_dir, config.source_config())),
@@ -211,8 +211,11 @@ def train_pose_encoder(config: FoundationConfig, source: Path, state_dir: Path, 
     sources = torch.stack([s.source for s in samples])
     targets = torch.stack([s.target for s in samples])
     poses = torch.stack([s.pose_gt for s in samples]).double()
-    motion = torch.cat([_rotation_vectors(poses[:, :3, :3]), poses[:, :3, 3]], dim=1).float()
-    motion = motion / motion.std(dim=0).clamp(min=1e-8)
+    rotation, translation = _rotation_vectors(poses[:, :3, :3]), poses[:, :3, 3]
+    # Each group divided by its root mean square (not per component: a nearly constant component, e.g. the
+    # forward speed, would be blown up), so rotation (radians) and translation (mm) weigh alike.
+    motion = torch.cat([rotation / rotation.square().mean().sqrt().clamp(min=1e-12),
+                        translation / translation.square().mean().sqrt().clamp(min=1e-12)], dim=1).float()
     torch.manual_seed(config.seed + 1)
     net = PoseIntrinsicsNet()
 
