@@ -127,6 +127,7 @@ def row_config(variant: str, preset: Preset, foundation: Foundation, target: Pat
     return TrainConfig(**values)
 
 
+@torch.no_grad()
 def _depth_maps(predict, frame: torch.Tensor) -> np.ndarray:
     return predict(frame[None]).float()[0].numpy()
 
