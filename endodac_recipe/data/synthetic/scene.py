@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .configs import SyntheticConfig
+from .configs import SCENE_STYLES, SyntheticConfig
 from .shading import EXP_FLOOR, Texture, vary_appearance
 from .surfaces import Buffers, HeightField, Tube, dot, normalise
 
@@ -74,8 +74,8 @@ class SyntheticScene:
         self.config = config
         self.num_frames = int(num_frames)
         self.style = style or config.scenes[0]
-        if self.style not in ("heightfield", "oblique", "tube", "folds", "across"):
-            raise ValueError(f"unknown scene style {self.style!r}; choose one of SCENE_STYLES.")
+        if self.style not in SCENE_STYLES:
+            raise ValueError(f"unknown scene style {self.style!r}; choose one of {', '.join(SCENE_STYLES)}.")
         self._buffer = Buffers()
         rng = np.random.default_rng(seed)
         sc = config.surface
@@ -87,7 +87,8 @@ class SyntheticScene:
         self.wall = HeightField(rng, sc, self.surface_distance_mm, max_slope=slope, buffers=self._buffer)
         self.tube = None if wall_style else Tube(rng, sc, self.wall, folds=self.style == "folds", buffers=self._buffer)
         texture, light = vary_appearance(config.texture, config.light, _sub_rng(seed, 1), config.appearance_variation)
-        self.light = light
+        #: this scene's own texture and light (drawn around the config's with ``appearance_variation``).
+        self.texture, self.light = texture, light
         self._texture = Texture(texture, rng, self._buffer)
         typical = self.surface_distance_mm if wall_style else 1.5 * sc.tube_radius_mm
         self._light_reference = light.reference_distance_mm or typical
