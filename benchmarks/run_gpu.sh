@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The prepared GPU benchmark: one call on a lent accelerator (device tool), figures into benchmarks/README.md
-# with the card's name. Installs the project into a fresh venv first if needed.
+# The GPU benchmark, one command on a machine with an NVIDIA GPU: `bash benchmarks/run_gpu.sh`. Record its
+# figures in benchmarks/README.md with the card's name (printed first), the date and this command. Installs
+# the project into a fresh venv first if needed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .bench-venv >/dev/null 2>&1 || true

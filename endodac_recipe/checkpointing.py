@@ -27,6 +27,18 @@ def _atomic(path: Path, write: Any) -> Path:
     return path
 
 
+def remove_stale_temporaries(path: Path | str) -> list[Path]:
+    """Delete the temporary files :func:`_atomic` leaves beside ``path`` when its process is killed mid-write.
+
+    Call it only when no process is writing ``path``. Returns the files removed.
+    """
+    path = Path(path)
+    stale = sorted(path.parent.glob(f".{path.name}.*.tmp")) if path.parent.is_dir() else []
+    for item in stale:
+        item.unlink(missing_ok=True)
+    return stale
+
+
 def save_checkpoint(path: Path | str, state: Mapping[str, Any]) -> Path:
     """``torch.save`` a checkpoint of tensors and plain values atomically: a crash never leaves half a file."""
     return _atomic(Path(path), lambda tmp: torch.save(dict(state), tmp))

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime as _dt
+import math
+import os
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Optional, get_args, get_origin, get_type_hints
@@ -15,6 +18,11 @@ DataKind = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
 TRAIN_DATA: tuple[str, ...] = ("synthetic", "scared", "video", "folder")
 #: Patch size of the DINOv2 ViT, and the factor the decoder pyramid needs (4 scales, ResNet strides).
 PATCH, PYRAMID = 14, 32
+#: What the training summary and every depth report say of a run without --weights.
+RANDOM_WEIGHTS_NOTE = (
+    "The DepthNet started from random weights (no --weights), not from a pretrained Depth Anything model, so "
+    "its depth is only as good as these few training steps made it: compare it with the constant depth floor."
+)
 
 
 @dataclass
@@ -70,6 +78,9 @@ class TrainConfig:
     resume: bool = field(default=False, metadata={"help": "Continue the run in --output-dir from its last checkpoint."})
 
     def __post_init__(self) -> None:
+        hints = get_type_hints(type(self))
+        for f in fields(self):
+            setattr(self, f.name, _checked(f.name, hints[f.name], getattr(self, f.name)))
         if self.data not in TRAIN_DATA:
             raise ValueError(f"--data {self.data} cannot be trained on; choose one of {', '.join(TRAIN_DATA)}.")
         for name in ("height", "width"):
@@ -94,8 +105,18 @@ class TrainConfig:
             raise ValueError(f"--frame-ids must start with 0 and name at least one neighbour, got {self.frame_ids}.")
         if self.camera_intrinsics is not None and len(self.camera_intrinsics) != 4:
             raise ValueError("--camera-intrinsics takes four numbers: fx fy cx cy (normalised by width/height).")
-        if self.batch_size <= 0 or self.epochs <= 0 or self.max_steps < 0:
-            raise ValueError("--batch-size and --epochs must be positive, --max-steps >= 0.")
+        for name, low in _COUNTS.items():
+            value = getattr(self, name)
+            if value < low:
+                raise ValueError(f"{_flag(name)} {value} must be {'at least 1' if low else '0 or more'}.")
+        for name in ("lr", "flow_lr", "lr_gamma", "min_depth", "max_depth"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{_flag(name)} {value} must be a positive number.")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"--weight-decay {self.weight_decay} must be 0 or more.")
+        if self.min_depth >= self.max_depth:
+            raise ValueError(f"--min-depth {self.min_depth} must be below --max-depth {self.max_depth}.")
         if not self.output_dir:
             self.output_dir = str(Path("runs") / f"endodac-{_dt.datetime.now():%Y%m%d-%H%M%S}")
 
@@ -116,14 +137,100 @@ class TrainConfig:
 
     @classmethod
     def from_yaml(cls, path: Path | str) -> "TrainConfig":
-        values = yaml.safe_load(Path(path).read_text()) or {}
-        if not isinstance(values, dict):
-            raise ValueError(f"{path}: a training config must be a YAML mapping of option: value.")
-        return cls.from_dict(values)
+        try:
+            return cls.from_dict(read_options(path))
+        except OptionTypeError as error:
+            raise OptionTypeError(f"{path}: {error}") from None
 
     @property
     def run_dir(self) -> Path:
         return Path(self.output_dir)
+
+
+#: Integer options and their smallest allowed value.
+_COUNTS: dict[str, int] = {
+    "batch_size": 1, "epochs": 1, "lr_step_epochs": 1, "checkpoint_every": 1, "log_every": 1, "rank": 1,
+    "max_steps": 0, "warmup_steps": 0, "num_workers": 0, "synthetic_frames": 0, "vit_height": 0, "vit_width": 0,
+}
+_ON, _OFF = ("on", "true", "yes"), ("off", "false", "no")
+
+
+class OptionTypeError(ValueError):
+    """An option's value has the wrong type (e.g. text for a number); the message names the option."""
+
+
+def _checked(name: str, kind: Any, value: Any) -> Any:
+    """``value`` as the type of option ``name``, or an :class:`OptionTypeError` naming both."""
+    if value is None and type(None) in get_args(kind):
+        return None
+    if type(None) in get_args(kind):  # Optional[X]
+        kind = next(k for k in get_args(kind) if k is not type(None))
+    got = f"got {value!r} ({type(value).__name__})"
+    if kind is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in _ON + _OFF:
+            return value.lower() in _ON
+        raise OptionTypeError(f"option {name}: expected on or off, {got}.")
+    if get_origin(kind) is Literal:
+        if isinstance(value, str) and value in get_args(kind):
+            return value
+        raise OptionTypeError(f"option {name}: expected one of {', '.join(get_args(kind))}, {got}.")
+    if kind is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise OptionTypeError(f"option {name}: expected a whole number, {got}.")
+    if kind is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):  # PyYAML reads 1e-4 (no dot) as text
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise OptionTypeError(f"option {name}: expected a number, {got}.")
+    if kind is str:
+        if isinstance(value, (str, os.PathLike)):
+            return os.fspath(value)
+        raise OptionTypeError(f"option {name}: expected text, {got}; in YAML, quote it.")
+    if get_origin(kind) is list:
+        item = get_args(kind)[0]
+        if isinstance(value, (list, tuple)):
+            return [_checked(f"{name}[{i}]", item, v) for i, v in enumerate(value)]
+        raise OptionTypeError(f"option {name}: expected a list, {got}.")
+    raise TypeError(f"option {name}: no check for type {kind}")
+
+
+class _OptionLoader(yaml.SafeLoader):
+    """YAML 1.2 booleans: only true / false. PyYAML's YAML 1.1 rules also make on / off / yes / no
+    booleans, which would turn ``split: off`` or ``output_dir: yes`` into ``False`` / ``True``; here they
+    stay text (boolean options accept on / off / yes / no as text)."""
+
+
+_OptionLoader.yaml_implicit_resolvers = {
+    first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:bool"]
+    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+_OptionLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
+)
+
+
+def read_options(path: Path | str) -> dict[str, Any]:
+    """The ``option: value`` mapping of a YAML config file; invalid YAML names the file, line and column."""
+    path = Path(path)
+    try:
+        values = yaml.load(path.read_text(), Loader=_OptionLoader)
+    except yaml.MarkedYAMLError as error:
+        mark = error.problem_mark or error.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ValueError(f"{path} is not valid YAML{where}: {error.problem or error.context}.") from None
+    except yaml.YAMLError as error:
+        raise ValueError(f"{path} is not valid YAML: {error}.") from None
+    values = values or {}
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: a training config must be a YAML mapping of option: value.")
+    return values
 
 
 def quickstart_config(**overrides: Any) -> TrainConfig:
@@ -181,24 +288,23 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
     """Resolve: the quickstart preset (no --config, synthetic data) or defaults, then YAML, then flags."""
+    hints = get_type_hints(TrainConfig)
     given: dict[str, Any] = {}
     for f in fields(TrainConfig):
         value = getattr(args, f.name, None)
         if value is None:
             continue
-        given[f.name] = (value == "on") if isinstance(value, str) and value in ("on", "off") else value
+        # Only boolean options take on / off: `--output-dir off` is a folder named off.
+        given[f.name] = (value == "on") if hints[f.name] is bool else value
     if getattr(args, "config", None):
-        values = yaml.safe_load(Path(args.config).read_text()) or {}
-        if not isinstance(values, dict):
-            raise ValueError(f"{args.config}: a training config must be a YAML mapping of option: value.")
-        values.update(given)
-        return TrainConfig.from_dict(values)
+        try:
+            return TrainConfig.from_dict({**read_options(args.config), **given})
+        except OptionTypeError as error:
+            raise OptionTypeError(f"{args.config}: {error}") from None
     if given.get("resume") and given.get("output_dir"):
         saved = Path(given["output_dir"]) / "config.yaml"
         if saved.is_file():
-            values = yaml.safe_load(saved.read_text())
-            values.update(given)
-            return TrainConfig.from_dict(values)
+            return TrainConfig.from_dict({**read_options(saved), **given})
     if given.get("data", "synthetic") == "synthetic":
         return quickstart_config(**given)
     return TrainConfig(**given)

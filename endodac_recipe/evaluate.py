@@ -29,9 +29,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _started_from_random_weights(model: Path) -> bool:
+    """Whether the DepthNet of a run or an export was a random network rather than --weights."""
+    import json
+
+    from endodac_recipe.config import TrainConfig
+    from endodac_recipe.exporting import EXPORT_JSON
+
+    if (model / EXPORT_JSON).is_file():
+        return json.loads((model / EXPORT_JSON).read_text())["base"].get("weights") is None
+    return not TrainConfig.from_yaml(model / "config.yaml").weights
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    from endodac_recipe.config import TrainConfig
+    from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
     from endodac_recipe.evaluation import evaluate_model
     from endodac_recipe.exporting import ExportError, load_model
     from endodac_recipe.training import resolve_data_path
@@ -53,8 +65,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     path = str(resolve_data_path(config))
             if path is None:
                 raise ValueError(f"--data {kind}: pass --data-path.")
+        notes = (RANDOM_WEIGHTS_NOTE,) if _started_from_random_weights(run) else ()
         report = evaluate_model(model, kind, Path(path), Path(args.output or run), split=args.split,
-                                batch_size=args.batch_size, label=run.name, meta={"model": str(run), "adapter": model.adapter})
+                                batch_size=args.batch_size, label=run.name, meta={"model": str(run), "adapter": model.adapter},
+                                notes=notes)
     except (ExportError, ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

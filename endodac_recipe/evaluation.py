@@ -1,15 +1,16 @@
 """Evaluation of a trained model: depth (the published protocol), pose (5-frame ATE) and learned intrinsics.
 
-Depth follows AF-SfMLearner / EndoDAC's standalone evaluator (spec §1.8): scale-0 disparity →
+Depth follows AF-SfMLearner / EndoDAC's standalone evaluator (``evaluate_depth.py``): scale-0 disparity →
 scaled disparity ``disp_to_depth(·, min_depth, max_depth)``, resized to the ground-truth size, inverted,
 per-image median scaling, clamped to the data set's caps (SCARED and synthetic 1e-3-150 mm, Hamlyn
 1e-3-150 mm as EndoDAC, C3VD 1e-3-100 mm), mean over images. Pose: pairs [frame k+1, frame k] through
-the pose net, no inversion, 5-frame snippets with least-squares scale (spec §1.9). Intrinsics: the
+the pose net, no inversion, 5-frame snippets with least-squares scale (``evaluate_pose.py``). Intrinsics: the
 learned K of every pose pair, normalised, mean ± std and % error against the known values (Table 3).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -19,7 +20,12 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from endodac_recipe.data import build_depth_eval_dataset, build_pose_eval_dataset, collate_depth_eval, collate_pose_pairs
+from endodac_recipe.data import (
+    build_depth_eval_dataset,
+    build_pose_eval_dataset,
+    collate_depth_eval,
+    collate_pose_pairs,
+)
 from endodac_recipe.data.errors import DataError
 from endodac_recipe.exporting import LoadedModel
 from endodac_recipe.geometry import disp_to_depth
@@ -117,9 +123,14 @@ def evaluate_model(
     batch_size: int = 4,
     label: str = "this run",
     meta: Optional[dict[str, str]] = None,
+    notes: Sequence[str] = (),
     quiet: bool = False,
 ) -> EvaluationReport:
-    """Every evaluation the data supports; writes ``metrics.json`` and ``metrics.md`` into ``output_dir``."""
+    """Every evaluation the data supports; writes ``metrics.json`` and ``metrics.md`` into ``output_dir``.
+
+    The depth row comes with the constant-depth floor on the same frames; ``notes`` are sentences the
+    report states before its tables (e.g. that the DepthNet started from random weights).
+    """
     path = Path(path)
     if kind not in DEPTH_EVAL_DATA:
         raise ValueError(f"cannot evaluate on {kind!r}: choose one of {', '.join(DEPTH_EVAL_DATA)} (they have ground truth).")
@@ -141,7 +152,7 @@ def evaluate_model(
             reference = known if known is not None else (0.82, 1.02, 0.5, 0.5)
             intrinsics = summarise_intrinsics(np.concatenate(all_k), reference=tuple(float(v) for v in reference))
     results = EvaluationResults(
-        depth=(depth,), pose=tuple(poses), intrinsics=intrinsics, label=label, meta=dict(meta or {})
+        depth=(depth,), pose=tuple(poses), intrinsics=intrinsics, label=label, meta=dict(meta or {}), notes=tuple(notes)
     )
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -28,11 +28,13 @@ from typing import Any, Callable, Optional
 import dvlora
 import peft
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file
 from torch import nn
 
 from endodac_recipe.checkpointing import save_safetensors
 from endodac_recipe.config import TrainConfig
+from endodac_recipe.intrinsics import run_intrinsics
 from endodac_recipe.models import DepthNet, DepthNetConfig, load_depth_anything
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
 
@@ -83,14 +85,6 @@ class LoadedModel:
         self.pose, self.intrinsics, self.input_size = other.pose, other.intrinsics, other.input_size
         self.min_depth, self.max_depth = other.min_depth, other.max_depth
         self.adapter = name
-
-
-def learned_intrinsics(metrics: Optional[dict[str, Any]]) -> Optional[list[float]]:
-    """The mean learned (fx, fy, cx, cy), normalised, from an evaluation's ``metrics.json`` content."""
-    params = ((metrics or {}).get("intrinsics") or {}).get("parameters")
-    if not params:
-        return None
-    return [float(params[name]["mean"]) for name in ("fx", "fy", "cx", "cy")]
 
 
 def _sha256(path: Path) -> str:
@@ -158,6 +152,16 @@ def _strict_load(module: nn.Module, state: dict[str, torch.Tensor], where: Path,
             "Was it exported from another architecture?"
         )
     module.load_state_dict(state, strict=True)
+
+
+def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
+    """``safetensors.torch.load_file`` with an :class:`ExportError` naming a damaged (e.g. truncated) file."""
+    try:
+        return load_file(path)
+    except (SafetensorError, OSError) as error:
+        raise ExportError(
+            f"{path} is not a readable safetensors file ({error}); the export is damaged: export the run again."
+        ) from None
 
 
 def _require(path: Path, what: str) -> Path:
@@ -230,7 +234,7 @@ def export_run(
         "kind": config.adapter,
         "path": f"adapters/{adapter_name}",
         "pose": f"adapters/{adapter_name}/pose_intrinsics.safetensors",
-        "intrinsics": learned_intrinsics(metrics),
+        "intrinsics": run_intrinsics(system.pose, config),
         "input_size": [config.height, config.width],
         "min_depth": config.min_depth,
         "max_depth": config.max_depth,
@@ -375,7 +379,7 @@ def _load_base(folder: Path, info: dict[str, Any]) -> DepthNet:
     if base.get("file"):
         net = depth_net_from_description(info["depth_net"])
         path = _require(folder / base["file"], "the base DepthNet weights")
-        _strict_load(net, load_file(path), path, "DepthNet")
+        _strict_load(net, _read_tensors(path), path, "DepthNet")
         return net
     weights = Path(base["weights"])
     if not weights.exists():
@@ -393,7 +397,7 @@ def _load_base(folder: Path, info: dict[str, Any]) -> DepthNet:
 
 def _load_pose(path: Path) -> PoseIntrinsicsNet:
     pose = PoseIntrinsicsNet()
-    _strict_load(pose, load_file(_require(path, "the Pose-Intrinsics weights")), path, "Pose-Intrinsics net")
+    _strict_load(pose, _read_tensors(_require(path, "the Pose-Intrinsics weights")), path, "Pose-Intrinsics net")
     return pose.eval()
 
 
@@ -421,11 +425,11 @@ def load_export(folder: Path | str, adapter: Optional[str] = None, merged: bool 
                 if len(names) > 1:
                     raise ExportError(f"{folder}: a fully fine-tuned model cannot share a folder with adapters.")
                 full = _require(path / "depth_net.safetensors", "the fine-tuned DepthNet")
-                _strict_load(base, load_file(full), full, "DepthNet")
+                _strict_load(base, _read_tensors(full), full, "DepthNet")
                 depth = base
                 continue
             _require(path / "adapter_config.json", f"adapter {name!r}")
-            _require(path / "adapter_model.safetensors", f"adapter {name!r}")
+            _read_tensors(_require(path / "adapter_model.safetensors", f"adapter {name!r}"))  # a damaged file, named
             if depth is None:
                 depth = peft.PeftModel.from_pretrained(base, str(path), adapter_name=name)
             else:
@@ -461,7 +465,7 @@ def load_merged_depth_net(folder: Path, info: dict[str, Any], adapter: str) -> D
     if entry.get("conv_neck") and entry["conv_neck"]["conv_neck_layers"]:
         dvlora.attach_conv_necks(net, dvlora.DVLoraConfig(**entry["conv_neck"]))
     path = _require(folder / entry["path"], "the merged DepthNet")
-    _strict_load(net, load_file(path), path, "DepthNet (with ConvNeck)")
+    _strict_load(net, _read_tensors(path), path, "DepthNet (with ConvNeck)")
     return net
 
 
@@ -482,8 +486,8 @@ def load_model(path: Path | str, adapter: Optional[str] = None, merged: bool = F
 
 def model_of_run(system: nn.Module, config: TrainConfig, run_dir: Path) -> LoadedModel:
     """A :class:`LoadedModel` over a run's networks already in memory (e.g. right after training)."""
-    summary = Path(run_dir) / "metrics.json"
-    intrinsics = learned_intrinsics(json.loads(summary.read_text())) if summary.is_file() else None
+    # From the networks themselves: the run folder's metrics.json may be an earlier (resumed) run's.
+    intrinsics = run_intrinsics(system.pose, config)
     return LoadedModel(
         depth=system.depth.eval(),
         pose=system.pose.eval(),

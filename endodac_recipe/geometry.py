@@ -1,7 +1,7 @@
 """Camera geometry for self-supervised depth: back-projection, projection, poses and warping.
 
 Pure functions, no state: every function checks the shapes of its inputs at entry and names
-the offending argument. The conventions are the EndoDAC ones (``data_eval_spec.md`` §4.2-§4.3):
+the offending argument. The conventions are the EndoDAC ones (BeileiCui/EndoDAC ``utils/layers.py``, ``trainer_end_to_end.py``):
 
 - Pixel ``(u, v)`` = (column, row) in pixels of the image the depth belongs to, with the centre
   of the top-left pixel at (0, 0).
@@ -300,7 +300,7 @@ def transformation_from_parameters(
 ) -> Tensor:
     """Pose network output -> 4x4 transform ``M = T(t) R(w)`` (rotate, then translate).
 
-    With ``invert=True`` returns the inverse, ``R^T T(-t)``. EndoDAC never inverts (spec §4.2):
+    With ``invert=True`` returns the inverse, ``R^T T(-t)``. EndoDAC never inverts (``trainer_end_to_end.py``):
     ``cam_T_cam(0 -> f) = M(axisangle, translation)`` for both source frames.
 
     Args:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Optional, Sequence
 
 
@@ -35,11 +36,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from endodac_recipe.exporting import ExportError, load_model
     from endodac_recipe.inference import InputError, run_inference
 
+    output = Path(args.output)
+    if output.exists() and not output.is_dir():
+        print(f"error: --output {output} is a file; name a folder (it is created if missing).", file=sys.stderr)
+        return 2
     try:
         model = load_model(args.model, adapter=args.adapter, merged=args.merged)
         report = run_inference(model, args.input, args.output, formats=args.format, preview=not args.no_preview,
                                video=args.video, ply=args.ply, intrinsics=args.intrinsics, batch_size=args.batch_size)
-    except (ExportError, InputError, ValueError, FileNotFoundError) as error:
+    except (ExportError, InputError, ValueError, FileNotFoundError, FileExistsError, NotADirectoryError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"{report.frames} frames in {report.seconds:.1f} s ({report.fps:.2f} frames/s), adapter "

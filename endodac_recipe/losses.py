@@ -6,7 +6,7 @@ Building blocks (pure functions, shapes checked at entry):
   :func:`masked_mean`, :func:`edge_aware_smoothness` (paper eq. for L_e),
   :func:`normalise_disparity`, :func:`appearance_flow_smoothness` (AF-SfMLearner's S_b).
 
-Composite losses (``data_eval_spec.md`` §4.4), on typed inputs:
+Composite losses (ShuweiShao/AF-SfMLearner / BeileiCui/EndoDAC ``trainer_end_to_end.py``), on typed inputs:
 
 - :func:`main_loss`: the loss L of depth, pose, intrinsics and the appearance-flow network.
 - :func:`position_loss`: the loss L0 of the optical-flow network.
@@ -209,7 +209,7 @@ def appearance_flow_smoothness(
 
 @dataclass(frozen=True)
 class LossWeights:
-    """Weights of the composite losses; defaults are EndoDAC's (``options.py``, spec §4.6)."""
+    """Weights of the composite losses; defaults are EndoDAC's (``options.py``)."""
 
     ssim_alpha: float = field(default=0.85, metadata={"help": "alpha of L_p (SSIM weight)."})
     disparity_smoothness: float = field(
@@ -239,7 +239,7 @@ def _as_tuple(items: Sequence[Tensor], name: str) -> tuple[Tensor, ...]:
 
 @dataclass(frozen=True)
 class LightingTerms:
-    """What the lighting modules give the losses for one source frame f (spec §4.3).
+    """What the lighting modules give the losses for one source frame f (AF-SfMLearner ``trainer_end_to_end.py``).
 
     Built by :func:`endodac_recipe.models.lighting.compute_lighting_terms`. One entry per scale s.
 

@@ -1,7 +1,7 @@
 """Evaluation metrics for depth, ego-motion and intrinsics, and the report writers.
 
-The protocols are the ones behind the published tables (AF-SfMLearner / EndoDAC, see
-``shared/specs/data_eval_spec.md`` §1.8-§1.10, §2.3, §3):
+The protocols are the ones behind the published tables (AF-SfMLearner / EndoDAC: ``evaluate_depth.py``,
+``evaluate_pose.py`` and ``utils/utils.py`` of ShuweiShao/AF-SfMLearner and BeileiCui/EndoDAC):
 
 * Depth (paper Table 1, supplementary Table "Definition of evaluation metrics"): the prediction
   is resized to the ground-truth size, inverted to depth, masked by the ground-truth caps,
@@ -45,6 +45,7 @@ __all__ = [
     "PoseSequenceResult",
     "compute_ate",
     "compute_depth_errors",
+    "constant_depth_floor",
     "evaluate_depth_frame",
     "evaluate_pose_sequence",
     "format_markdown",
@@ -58,8 +59,8 @@ __all__ = [
 
 ArrayLike = np.ndarray | torch.Tensor | Sequence[float]
 
-#: Ground-truth depth caps (min, max) in mm per data set, exclusive on both ends (spec §1.8, §2.3,
-#: §3). Hamlyn uses EndoDAC's evaluator (150 mm), not EDaM's 1-300 mm: numbers with other caps are
+#: Ground-truth depth caps (min, max) in mm per data set, exclusive on both ends (``evaluate_depth.py``
+#: of AF-SfMLearner and EndoDAC; C3VD's 100 mm is EndoDAC's). Hamlyn uses EndoDAC's evaluator (150 mm), not EDaM's 1-300 mm: numbers with other caps are
 #: not comparable to the paper's Table 1.
 DEPTH_CAPS_MM: dict[str, tuple[float, float]] = {
     "scared": (1e-3, 150.0),
@@ -81,7 +82,7 @@ DEPTH_METRIC_LABELS: tuple[str, ...] = (
 )
 
 INTRINSICS_NAMES: tuple[str, ...] = ("fx", "fy", "cx", "cy")
-#: The normalised SCARED intrinsics of the reference loader, (fx/W, fy/H, cx/W, cy/H) (spec §1.6);
+#: The normalised SCARED intrinsics of the reference loader, (fx/W, fy/H, cx/W, cy/H) (``datasets/scared_dataset.py``);
 #: the "Ground Truth" column of the paper's Table 3.
 SCARED_NORMALISED_INTRINSICS: tuple[float, float, float, float] = (0.82, 1.02, 0.5, 0.5)
 
@@ -230,7 +231,7 @@ def evaluate_depth_frame(
     pred_kind: Literal["disparity", "depth"] = "disparity",
     pred_depth_scale_factor: float = 1.0,
 ) -> FrameEvaluation:
-    """Evaluate one predicted map against its ground truth with the reference protocol (spec §1.8).
+    """Evaluate one predicted map against its ground truth with the reference protocol (``evaluate_depth.py``).
 
     Steps, in the reference's order:
 
@@ -301,6 +302,23 @@ def evaluate_depth_frame(
     return FrameEvaluation(compute_depth_errors(g, pv), ratio)
 
 
+def constant_depth_floor(gt_depth_mm: ArrayLike, *, min_depth: float, max_depth: float) -> DepthErrors:
+    """The metrics of a constant depth after median scaling: every valid pixel at median(gt_valid).
+
+    Any constant prediction becomes exactly this after step 4 of :func:`evaluate_depth_frame`, so it is
+    the score a model that has learnt no depth structure gets; a model is only useful below it.
+
+    Raises:
+        NoValidDepthError: no GT pixel lies inside the caps (min_depth, max_depth) mm.
+    """
+    gt = _squeeze_to_2d(_to_numpy(gt_depth_mm, "gt_depth_mm"), "gt_depth_mm")
+    with np.errstate(invalid="ignore"):
+        g = gt[(gt > min_depth) & (gt < max_depth)]
+    if g.size == 0:
+        raise NoValidDepthError(f"no ground-truth pixel inside the caps ({min_depth}, {max_depth}) mm")
+    return compute_depth_errors(g, np.clip(np.full_like(g, np.median(g)), min_depth, max_depth))
+
+
 @dataclass(frozen=True)
 class DepthProtocol:
     """What was done to produce a depth number, so that a report can state it exactly."""
@@ -369,9 +387,10 @@ class DepthSummary:
     n_skipped: int  # frames without any valid GT pixel
     ratio_median: float | None  # median of the per-image ratios (None without median scaling)
     ratio_std: float | None  # std(ratio / median), population std as the reference
+    floor: DepthErrors | None = None  # :func:`constant_depth_floor`, mean over the same images
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "protocol": self.protocol.to_dict(),
             "metrics": self.errors.to_dict(),
             "n_frames": self.n_frames,
@@ -379,11 +398,14 @@ class DepthSummary:
             "ratio_median": self.ratio_median,
             "ratio_std": self.ratio_std,
         }
+        if self.floor is not None:
+            out["constant_depth_floor"] = self.floor.to_dict()
+        return out
 
 
 @dataclass
 class DepthEvaluation:
-    """Accumulates per-frame results over a split and summarises them (spec §1.8 step 4).
+    """Accumulates per-frame results over a split and summarises them (``evaluate_depth.py``: mean over images).
 
     Frames with no valid GT pixel are skipped and counted, as EndoDAC drops all-NaN rows.
     """
@@ -391,6 +413,7 @@ class DepthEvaluation:
     protocol: DepthProtocol
     _errors: list[np.ndarray] = field(default_factory=list, repr=False)
     _ratios: list[float] = field(default_factory=list, repr=False)
+    _floor: list[np.ndarray] = field(default_factory=list, repr=False)
     n_skipped: int = 0
 
     def __len__(self) -> int:
@@ -426,6 +449,8 @@ class DepthEvaluation:
             self.n_skipped += 1
             return None
         self.add(result)
+        floor = constant_depth_floor(gt_depth_mm, min_depth=self.protocol.min_depth, max_depth=self.protocol.max_depth)
+        self._floor.append(floor.as_array())
         return result
 
     def summary(self) -> DepthSummary:
@@ -447,6 +472,8 @@ class DepthEvaluation:
             n_skipped=self.n_skipped,
             ratio_median=ratio_median,
             ratio_std=ratio_std,
+            # Frames given through add() carry no ground truth: then there is no floor on the same frames.
+            floor=DepthErrors.from_array(np.mean(np.stack(self._floor), axis=0)) if len(self._floor) == len(self._errors) else None,
         )
 
 
@@ -515,7 +542,7 @@ def rotation_error(R_pred: ArrayLike, R_gt: ArrayLike) -> np.ndarray:
 
 
 def snippet_positions_rotations(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Chain relative transforms: C_0 = I, C_j = C_{j−1}·T_j (right-multiplying, spec §1.9).
+    """Chain relative transforms: C_0 = I, C_j = C_{j−1}·T_j (right-multiplying, as ``evaluate_pose.py``).
 
     Args:
         rel: (m, 4, 4) relative transforms of the snippet.
@@ -564,7 +591,7 @@ class PoseSequenceResult:
 def evaluate_pose_sequence(
     gt_rel: ArrayLike, pred_rel: ArrayLike, snippet: int = 5, *, name: str = "sequence"
 ) -> PoseSequenceResult:
-    """The 5-frame-snippet pose evaluation of AF-SfMLearner / EndoDAC (spec §1.9).
+    """The 5-frame-snippet pose evaluation of AF-SfMLearner / EndoDAC (``evaluate_pose.py``).
 
     For i = 0 … N−2 the snippet holds transforms [i, i + snippet − 1), truncated at the end
     (so N − 1 snippets, the last ones shorter). Each is chained with
@@ -729,9 +756,10 @@ class EvaluationResults:
     intrinsics: IntrinsicsSummary | None = None
     label: str = "this run"  # row label in the Markdown tables
     meta: dict[str, str] = field(default_factory=dict)  # e.g. run directory, command, checkpoint
+    notes: tuple[str, ...] = ()  # sentences a reader must see before the numbers
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"label": self.label, "meta": dict(self.meta)}
+        out: dict[str, Any] = {"label": self.label, "meta": dict(self.meta), "notes": list(self.notes)}
         out["depth"] = [d.to_dict() for d in self.depth]
         out["pose"] = [p.to_dict() for p in self.pose]
         if self.pose:
@@ -755,14 +783,22 @@ def format_markdown(results: EvaluationResults) -> str:
         lines.append(f"- {key}: `{value}`")
     if results.meta:
         lines.append("")
+    lines += [*results.notes, ""] if results.notes else []
     if results.depth:
         lines += ["## Depth", ""]
         rows = []
         for d in results.depth:
             label = f"{d.protocol.dataset} ({d.protocol.split})"
             rows.append([label, *(f"{v:.3f}" for v in d.errors.as_array())])
+            if d.floor is not None:
+                rows.append([f"constant depth floor, {label}", *(f"{v:.3f}" for v in d.floor.as_array())])
         lines += _table(["Data", *DEPTH_METRIC_LABELS], rows)
         lines.append("")
+        if any(d.floor is not None for d in results.depth):
+            lines.append(
+                "- Constant depth floor: a constant depth, median-scaled (every pixel at the frame's median ground "
+                "truth), on the same frames with the same protocol; a model that learnt depth scores better."
+            )
         for d in results.depth:
             ratio = (
                 f"; median ratio {d.ratio_median:.4g}, std(ratio/median) {d.ratio_std:.4g}"

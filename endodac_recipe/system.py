@@ -1,7 +1,7 @@
 """The EndoDAC system: DepthNet + Pose-Intrinsics net (+ lighting modules) and the self-supervised objective.
 
 One ``nn.Module`` holds every network so that accelerate / DDP wrap them together; its ``forward``
-computes one stage of the reference's alternating scheme (spec §4.5):
+computes one stage of the reference's alternating scheme (BeileiCui/EndoDAC ``trainer_end_to_end.py``):
 
 * ``stage="flow"``: the optical-flow ("position") network's loss L0 (registration vs the refined target,
   plus flow smoothness); the appearance-flow network runs without gradient;

@@ -17,7 +17,7 @@ import tempfile
 from pathlib import Path
 from typing import Optional, Sequence
 
-from endodac_recipe.config import TrainConfig, add_config_arguments, config_from_arguments
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, add_config_arguments, config_from_arguments
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,13 +47,18 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
         f"trained {result.steps} steps in {result.seconds:.0f} s; phase {result.phase}; photometric loss "
         f"{result.photometric_start:.4f} -> {result.photometric_end:.4f}"
     )
+    if not config.weights:
+        print(RANDOM_WEIGHTS_NOTE)
     metrics = None
     if config.evaluate:
         metrics = _evaluate_after_training(config, files, written, result.system)
     if config.export:
         from endodac_recipe.exporting import export_run, print_sizes
 
-        # The run's own export is regenerated (after --resume too): built aside, then swapped in.
+        # The run's own export is regenerated (after --resume too): built aside, then swapped in. A staging
+        # folder left by a killed run is removed first.
+        for stale in files.root.glob(".export-*"):
+            shutil.rmtree(stale, ignore_errors=True)
         staging = Path(tempfile.mkdtemp(prefix=".export-", dir=files.root))
         export_run(files.root, staging, merge=False, metrics=metrics, command=command)
         if files.export.exists():
@@ -88,7 +93,7 @@ def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path
         return None
     # The networks just trained, not a reload from disk (the last checkpoint holds the same tensors).
     report = evaluate_model(model_of_run(system, config, files.root), kind, path, files.root, label=files.root.name,
-                            meta={"run": str(files.root)})
+                            meta={"run": str(files.root)}, notes=() if config.weights else (RANDOM_WEIGHTS_NOTE,))
     print(report.markdown)
     written["metrics"] = report.json_path
     written["metrics_md"] = report.markdown_path

@@ -1,4 +1,4 @@
-"""The EndoDAC training loop (paper §2-3, spec §4.5): two AdamW optimisers, DV-LoRA phases, checkpoints.
+"""The EndoDAC training loop (paper §2-3; BeileiCui/EndoDAC ``trainer_end_to_end.py``): two AdamW optimisers, DV-LoRA phases, checkpoints.
 
 Per batch, with the lighting modules on:
   1. ``flow`` stage: only the optical-flow network is in train mode; L0 steps the flow optimiser;
@@ -26,13 +26,13 @@ import dvlora
 import numpy as np
 import torch
 from accelerate import Accelerator
-from accelerate.utils import DistributedDataParallelKwargs
+from accelerate.utils import DataLoaderConfiguration, DistributedDataParallelKwargs
 from torch import nn
 from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
-from endodac_recipe.checkpointing import load_checkpoint, save_checkpoint, save_safetensors
-from endodac_recipe.config import TrainConfig
+from endodac_recipe.checkpointing import load_checkpoint, remove_stale_temporaries, save_checkpoint, save_safetensors
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data import build_train_dataset, collate_train, ensure_synthetic_dataset
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models import DepthNet
@@ -129,7 +129,7 @@ def resolve_data_path(config: TrainConfig) -> Path:
     return path
 
 
-def build_training_data(config: TrainConfig, data_path: Path):
+def build_training_data(config: TrainConfig, data_path: Path, augment: bool = True):
     intrinsics = None
     if config.camera_intrinsics is not None:
         fx, fy, cx, cy = config.camera_intrinsics
@@ -141,7 +141,7 @@ def build_training_data(config: TrainConfig, data_path: Path):
         width=config.width,
         frame_ids=tuple(config.frame_ids),
         split=config.split,
-        augment=True,
+        augment=augment,
         intrinsics=intrinsics,
         skip_bad=config.skip_bad,
         seed=config.seed,
@@ -252,23 +252,37 @@ def _finite_or_raise(
     return value
 
 
-def prepare_run(config: TrainConfig, files: RunFiles, accelerator: Accelerator) -> DepthNet:
-    """Create the run folder (refusing to overwrite a finished run), save the config and the base weights."""
+def prepare_run(config: TrainConfig, files: RunFiles, accelerator: Accelerator) -> tuple[DepthNet, Optional[dict]]:
+    """Check the run folder, then create it and save the config and the base weights.
+
+    Every refusal (a finished run without --resume, a missing checkpoint, a resume with other options)
+    comes before anything is written, so a refused start leaves the run folder as it was. Returns the
+    frozen DepthNet and, on --resume, the checkpoint's content.
+    """
     if files.checkpoint.exists() and not config.resume:
         raise FileExistsError(
             f"{files.root} already holds a training run; pass --resume to continue it or choose another --output-dir."
         )
     if config.resume and not files.checkpoint.exists():
         raise FileNotFoundError(f"--resume: no checkpoint at {files.checkpoint}.")
+    state = None
+    if config.resume:
+        state = load_checkpoint(files.checkpoint)
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"{files.checkpoint} is not an EndoDAC training checkpoint.")
+        _check_resumed_config(state["config"], config, files.checkpoint)
     # On resume the frozen base is read back, not rebuilt from the seed (another torch could draw differently).
     base = load_base_depth_net(config, files) if config.resume else build_base_depth_net(config)
     if accelerator.is_main_process:
         files.root.mkdir(parents=True, exist_ok=True)
+        # A process killed while writing leaves its temporary file behind; no writer of this run is alive now.
+        for path in (files.checkpoint, files.base_weights):
+            remove_stale_temporaries(path)
         config.save_yaml(files.config)
         if not config.weights and not files.base_weights.exists():
             # A random base cannot be rebuilt from a file name: keep it, so export / evaluate find it.
             save_safetensors(files.base_weights, base.state_dict(), metadata={"format": "endodac-depthnet"})
-    return base
+    return base, state
 
 
 def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool = False) -> TrainResult:
@@ -283,14 +297,15 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
     files = RunFiles(Path(config.output_dir))
     accelerator = Accelerator(
         mixed_precision=config.mixed_precision,
-        split_batches=True,
+        # accelerate 1.x ignores Accelerator(split_batches=...): only the data loader configuration splits.
+        dataloader_config=DataLoaderConfiguration(split_batches=True),
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
     )
     data_path = resolve_data_path(config) if accelerator.is_main_process else None
     accelerator.wait_for_everyone()
     data_path = data_path or resolve_data_path(config)
     dataset = build_training_data(config, data_path)
-    base = prepare_run(config, files, accelerator)
+    base, state = prepare_run(config, files, accelerator)
     system = build_system(config, base)
     trainable = _ever_trainable(system)
     main_opt, flow_opt = build_optimizers(system, config)
@@ -315,11 +330,7 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
     )
 
     step, epoch, batch_in_epoch = 0, 0, 0
-    if config.resume:
-        state = load_checkpoint(files.checkpoint)
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"{files.checkpoint} is not an EndoDAC training checkpoint.")
-        _check_resumed_config(state["config"], config, files.checkpoint)
+    if state is not None:
         _load_trainable_state(system, state["trained"], set(trainable))
         main_opt.load_state_dict(state["optimizers"]["main"])
         main_sched.load_state_dict(state["schedulers"]["main"])
@@ -387,6 +398,9 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
         # The prepared loader passes its own epoch counter to the sampler and the data set when iterated
         # (and skip_first_batches copies it), so set it there: data order and augmentation follow the epoch.
         loader.set_epoch(epoch)
+        # accelerate's set_epoch reaches the data set only when the sampler has no set_epoch of its own, which
+        # is never the case once the sampler is sharded over processes: set the augmentation's epoch directly.
+        dataset.set_epoch(epoch)
         epoch_loader = accelerator.skip_first_batches(loader, batch_in_epoch) if batch_in_epoch else loader
         for batch in epoch_loader:
             batch: TrainBatch
@@ -444,11 +458,11 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
         system=inner,
     )
     if accelerator.is_main_process:
-        files.summary.write_text(
-            json.dumps(
-                {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(result).items() if k != "system"}, indent=2
-            )
-        )
+        summary = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(result).items() if k != "system"}
+        summary["depth_net_init"] = config.weights or "random"
+        if not config.weights:
+            summary["note"] = RANDOM_WEIGHTS_NOTE
+        files.summary.write_text(json.dumps(summary, indent=2))
     return result
 
 

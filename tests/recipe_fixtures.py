@@ -36,3 +36,35 @@ def tiny_config(data_path: Path, output_dir: Path, **overrides: Any) -> TrainCon
     )
     values.update(overrides)
     return quickstart_config(**values)
+
+
+def constant_floor_by_hand(data_path: Path, *, height: int, width: int, split: str = "test") -> dict[str, float]:
+    """The constant, median-scaled depth's seven metrics over a split, in plain NumPy float64.
+
+    Per frame: the GT pixels inside the data's caps, a prediction equal to their median everywhere, the
+    standard formulas; then the unweighted mean over frames.
+    """
+    import numpy as np
+
+    from endodac_recipe.data import build_depth_eval_dataset
+
+    dataset = build_depth_eval_dataset("synthetic", data_path, height=height, width=width, split=split)
+    low, high = dataset.depth_cap_mm
+    rows = []
+    for i in range(len(dataset)):
+        gt = dataset[i].depth_gt.numpy().astype(np.float64)
+        g = gt[(gt > low) & (gt < high)]
+        p = np.full_like(g, np.median(g))
+        ratio = np.maximum(g / p, p / g)
+        rows.append([np.mean(np.abs(g - p) / g), np.mean((g - p) ** 2 / g), np.sqrt(np.mean((g - p) ** 2)),
+                     np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)), *(np.mean(ratio < 1.25**k) for k in (1, 2, 3))])
+    mean = np.mean(rows, axis=0)
+    return dict(zip(("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"), (float(v) for v in mean)))
+
+
+def no_traceback_one_line(stderr: str) -> str:
+    """The last non-empty line of a command's stderr, after checking that it printed no traceback."""
+    assert "Traceback" not in stderr, stderr[-3000:]
+    lines = [line for line in stderr.splitlines() if line.strip() and "Warning" not in line and not line.startswith(" ")]
+    assert lines, "the command printed no error"
+    return lines[-1]

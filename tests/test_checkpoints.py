@@ -19,9 +19,8 @@ from endodac_recipe.models import (
     load_depth_anything,
 )
 
-transformers = pytest.importorskip("transformers")
-
-KEYS_JSON = Path("/work/shared/specs/depth_anything_keys.json")
+#: Key names and shapes of the released Depth Anything files (official .pth and transformers layouts).
+KEYS_JSON = Path(__file__).parent / "data" / "depth_anything_keys.json"
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 # Tiny but complete layout: 12 blocks so that the v1 (8-11) and v2 (2, 5, 8, 11) taps differ.
@@ -192,7 +191,7 @@ def test_hf_missing_key_is_named_in_hf_terms(tmp_path: Path) -> None:
 
 
 def _official_state_dict(size: str, seed: int = 0) -> dict[str, torch.Tensor]:
-    """Random tensors with the official Depth Anything key names and shapes (spec JSON)."""
+    """Random tensors with the official Depth Anything key names and shapes (``tests/data`` key table)."""
     layout = json.loads(KEYS_JSON.read_text())[size]["official"]
     gen = torch.Generator().manual_seed(seed)
     return {key: torch.randn(shape, generator=gen) * 0.02 for key, shape in layout}
@@ -205,7 +204,6 @@ SIZES = [
 ]
 
 
-@pytest.mark.skipif(not KEYS_JSON.is_file(), reason="needs shared/specs/depth_anything_keys.json")
 @pytest.mark.parametrize("size, dim, depth", SIZES)
 def test_official_layout_loads_strictly(tmp_path: Path, size: str, dim: int, depth: int) -> None:
     sd = _official_state_dict(size)
@@ -223,7 +221,6 @@ def test_official_layout_loads_strictly(tmp_path: Path, size: str, dim: int, dep
     assert {k for k in loaded if not k.startswith("depth_head.conv_depth_")} == set(sd) - {"pretrained.mask_token"}
 
 
-@pytest.mark.skipif(not KEYS_JSON.is_file(), reason="needs shared/specs/depth_anything_keys.json")
 @pytest.mark.parametrize("size", ["vits", "vitb", "vitl"])
 def test_key_tables_of_every_released_size(size: str) -> None:
     """DepthNet's keys are the official ones; the HF mapping covers the on-disk and v5 tables exactly."""
@@ -246,7 +243,6 @@ def test_key_tables_of_every_released_size(size: str) -> None:
         assert sorted(used) == sorted(hf), layout
 
 
-@pytest.mark.skipif(not KEYS_JSON.is_file(), reason="needs shared/specs/depth_anything_keys.json")
 def test_official_layout_removed_or_renamed_key_fails(tmp_path: Path) -> None:
     sd = _official_state_dict("vits")
     removed = dict(sd)

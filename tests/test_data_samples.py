@@ -32,7 +32,7 @@ def test_intrinsics_pyramid_scales_rows_by_integer_sizes() -> None:
         expected = np.array([[0.7 * w, 0, 0.45 * w, 0], [0, 0.9 * h, 0.55 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
         np.testing.assert_allclose(K[s].numpy(), expected, rtol=1e-6)
         np.testing.assert_allclose((K[s] @ inv_K[s]).numpy(), np.eye(4), atol=1e-5)
-    # The reference's numbers at 320x256 (spec §1.6).
+    # The reference's numbers at 320x256 (ShuweiShao/AF-SfMLearner `datasets/scared_dataset.py`, `mono_dataset.py`).
     K0 = intrinsics_pyramid(SCARED_NORMALIZED_K, 256, 320, 1)[0][0]
     np.testing.assert_allclose([K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2]], [262.4, 261.12, 160.0, 128.0], rtol=1e-6)
 

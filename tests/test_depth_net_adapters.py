@@ -10,14 +10,12 @@ from pathlib import Path
 import pytest
 import torch
 
-dvlora = pytest.importorskip("dvlora")
-if not hasattr(dvlora, "DVLoraConfig"):
-    pytest.skip("the dvlora package does not export DVLoraConfig yet", allow_module_level=True)
+import dvlora
+from endodac_recipe.models import EncoderSpec, build_depth_net
+from endodac_recipe.models.adapters import DECODER_MODULES, apply_dvlora, parameter_breakdown
 
-from endodac_recipe.models import EncoderSpec, build_depth_net  # noqa: E402
-from endodac_recipe.models.adapters import DECODER_MODULES, apply_dvlora, parameter_breakdown  # noqa: E402
-
-KEYS_JSON = Path("/work/shared/specs/depth_anything_keys.json")
+#: Key names and shapes of the released Depth Anything files (official .pth and transformers layouts).
+KEYS_JSON = Path(__file__).parent / "data" / "depth_anything_keys.json"
 TINY = EncoderSpec("tiny", embed_dim=32, depth=6, num_heads=2, features=8, out_channels=(8, 16, 32, 32))
 
 
@@ -54,10 +52,10 @@ def test_vitb_trainable_parameters_match_shapes_and_paper(capsys: pytest.Capture
     assert counts.total == base_total + factors + vectors + neck
     # Warm-up phase (A, B, ConvNeck, decoders): the paper's "1.6 M trainable".
     assert abs(counts.warmup_trainable - 1.6e6) <= 0.10 * 1.6e6
-    if KEYS_JSON.is_file():  # the released ViT-B Depth Anything, from its key table
-        layout = json.loads(KEYS_JSON.read_text())["vitb"]["official"]
-        official = sum(math.prod(shape) for key, shape in layout if key != "pretrained.mask_token")
-        assert base_total == official + decoder
+    # the released ViT-B Depth Anything, from its key table
+    layout = json.loads(KEYS_JSON.read_text())["vitb"]["official"]
+    official = sum(math.prod(shape) for key, shape in layout if key != "pretrained.mask_token")
+    assert base_total == official + decoder
     assert abs(counts.total - 99.0e6) <= 0.01 * 99.0e6
 
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)

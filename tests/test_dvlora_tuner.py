@@ -136,7 +136,7 @@ def test_trainable_count_vit_b14_in_each_phase() -> None:
     counts["vector"] = trainable()
     expected = {"all": ab + uv, "lora": ab, "vector": uv}
     assert counts == expected, f"trainable counts {counts} != from shapes {expected}"
-    assert expected["lora"] == 368_640 and expected["vector"] == 46_176  # EndoDAC's table (spec §5.6)
+    assert expected["lora"] == 368_640 and expected["vector"] == 46_176  # counted from the layer shapes of BeileiCui/EndoDAC `models/backbones/mylora/layers.py`
 
 
 # -------------------------------------------------------------------------------------- save / load

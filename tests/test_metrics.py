@@ -177,7 +177,7 @@ def test_frame_resizes_disparity_or_depth_as_requested() -> None:
     got_depth, _ = evaluate_depth_frame(gt, disp, min_depth=1e-3, max_depth=150.0, resize="depth")
     want_depth = _protocol_by_hand(gt, _cv2_linear_reference(1.0 / disp, 10, 13), 1e-3, 150.0)
     np.testing.assert_allclose(got_depth.as_array(), want_depth.as_array(), rtol=1e-10)
-    # The two conventions really differ (spec §6 item 3).
+    # The two conventions really differ (standalone `evaluate_depth.py` vs EndoDAC's in-training evaluation).
     assert abs(got_disp.abs_rel - got_depth.abs_rel) > 1e-6
 
     # A depth-valued prediction resized as disparity gives the same as its inverse given as disparity.

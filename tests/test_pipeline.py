@@ -13,12 +13,13 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE
 from endodac_recipe.evaluation import predict_scaled_disparity
 from endodac_recipe.exporting import ExportError, export_run, load_model
 from endodac_recipe.inference import InputError, run_inference
 from endodac_recipe.outputs import load_depth_png16, read_ply
 from endodac_recipe.training import train
-from recipe_fixtures import tiny_config, tiny_synthetic
+from recipe_fixtures import constant_floor_by_hand, no_traceback_one_line, tiny_config, tiny_synthetic
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +73,13 @@ def test_evaluate_export_load_infer(runs: dict[str, Path], data: Path, tmp_path:
     assert [params[k]["reference"] for k in ("fx", "fy", "cx", "cy")] == pytest.approx([0.82, 1.02, 0.5, 0.5])
     table = (run / "metrics.md").read_text()
     assert "| Abs Rel" in table and "150 mm" in table
+    # the constant-depth floor on the same frames, and the sentence saying the DepthNet started random
+    floor = constant_floor_by_hand(data, height=64, width=96)
+    assert depth["constant_depth_floor"].keys() == depth["metrics"].keys()
+    assert depth["constant_depth_floor"] == pytest.approx(floor, rel=1e-9, abs=1e-12)
+    assert "| constant depth floor, synthetic (test) | " + " | ".join(
+        f"{floor[k]:.3f}" for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")) + " |" in table
+    assert RANDOM_WEIGHTS_NOTE in table and metrics["notes"] == [RANDOM_WEIGHTS_NOTE]
 
     export = tmp_path / "export"
     result = _cli("export", "--run", str(run), "--output", str(export), "--merge", cwd=tmp_path)
@@ -207,3 +215,68 @@ def test_every_command_has_help(tmp_path: Path) -> None:
     for module in ("train", "evaluate", "export", "infer", "prepare"):
         result = _cli(module, "--help", cwd=tmp_path)
         assert result.returncode == 0 and "usage" in result.stdout.lower(), (module, result.stderr[-1000:])
+
+
+def _pose_net_intrinsics_by_hand(run: Path, data: Path) -> np.ndarray:
+    """Mean normalised K of the run's Pose-Intrinsics net over every training sample's pairs [f, 0]."""
+    from endodac_recipe.data import build_train_dataset
+    from endodac_recipe.training import load_trained_system
+
+    system, _, _ = load_trained_system(run)
+    dataset = build_train_dataset("synthetic", data, height=64, width=96, frame_ids=(0, -1, 1), augment=False)
+    assert len(dataset) <= 32  # so every sample is among the ones averaged
+    rows = []
+    with torch.no_grad():
+        for i in range(len(dataset)):
+            color = dataset[i].color
+            for j in (1, 2):
+                K = system.pose(color[j][None], color[0][None]).K[0].double()
+                rows.append([K[0, 0] / 96, K[1, 1] / 64, K[0, 2] / 96, K[1, 2] / 64])
+    return np.array(rows).mean(axis=0)
+
+
+def test_an_unevaluated_run_exports_the_pose_nets_intrinsics(runs: dict[str, Path], data: Path, tmp_path: Path) -> None:
+    # the runs were trained with --evaluate off: nothing was evaluated, yet the export knows its K
+    export = export_run(runs["a"], tmp_path / "export")
+    intrinsics = json.loads((export / "endodac_export.json").read_text())["adapters"]["default"]["intrinsics"]
+    expected = _pose_net_intrinsics_by_hand(runs["a"], data)
+    assert intrinsics == pytest.approx(expected.tolist(), rel=1e-5)
+    from PIL import Image
+
+    Image.fromarray(_frame(0)).save(tmp_path / "frame.png")
+    result = _cli("infer", "--model", str(export), "--input", str(tmp_path / "frame.png"), "--output",
+                  str(tmp_path / "out"), "--ply", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert read_ply(tmp_path / "out" / "frame.ply").points.shape == (64 * 96, 3)
+
+
+def test_a_run_folders_metrics_json_does_not_give_the_models_intrinsics(runs: dict[str, Path], data: Path,
+                                                                        tmp_path: Path) -> None:
+    # a resumed run folder can hold the previous run's metrics.json: its intrinsics are not this model's
+    run = tmp_path / "run"
+    shutil.copytree(runs["a"], run)
+    stale = {"intrinsics": {"parameters": {k: {"mean": 9.0} for k in ("fx", "fy", "cx", "cy")}}}
+    (run / "metrics.json").write_text(json.dumps(stale))
+    model = load_model(run)
+    assert model.intrinsics == pytest.approx(_pose_net_intrinsics_by_hand(run, data).tolist(), rel=1e-5)
+
+
+def test_infer_errors_name_the_file_without_a_traceback(runs: dict[str, Path], tmp_path: Path) -> None:
+    export = export_run(runs["a"], tmp_path / "export")
+    from PIL import Image
+
+    Image.fromarray(_frame(0)).save(tmp_path / "frame.png")
+    taken = tmp_path / "taken.png"
+    taken.write_bytes(b"a file, not a folder")
+    result = _cli("infer", "--model", str(export), "--input", str(tmp_path / "frame.png"), "--output", str(taken),
+                  cwd=tmp_path)
+    line = no_traceback_one_line(result.stderr)
+    assert result.returncode == 2 and f"--output {taken} is a file" in line, result.stderr
+    adapter = export / "adapters" / "default" / "adapter_model.safetensors"
+    adapter.write_bytes(adapter.read_bytes()[: adapter.stat().st_size // 2])
+    with pytest.raises(ExportError, match=f"{adapter} is not a readable safetensors file"):
+        load_model(export)
+    result = _cli("infer", "--model", str(export), "--input", str(tmp_path / "frame.png"), "--output",
+                  str(tmp_path / "out"), cwd=tmp_path)
+    line = no_traceback_one_line(result.stderr)
+    assert result.returncode == 2 and f"{adapter} is not a readable safetensors file" in line, result.stderr

@@ -22,8 +22,9 @@ from endodac_recipe.models.pose_intrinsics import (
 H, W = 64, 80
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def net() -> PoseIntrinsicsNet:
+    """A fresh net per test: tests change its weights and its BatchNorm statistics (train-mode forwards)."""
     torch.manual_seed(0)
     return PoseIntrinsicsNet()
 
@@ -71,16 +72,12 @@ def test_pose_transform_is_built_from_the_prediction(net: PoseIntrinsicsNet) -> 
         net.pose_decoder.conv2.weight.zero_()
         net.pose_decoder.conv2.bias.zero_()
         net.pose_decoder.conv2.bias[3:6] = torch.tensor([1.0, -2.0, 3.0])
-    try:
-        out = net(torch.rand(1, 3, H, W), torch.rand(1, 3, H, W))
-        torch.testing.assert_close(out.T, translation_matrix(torch.tensor([[0.001, -0.002, 0.003]])))
-    finally:
-        torch.manual_seed(3)
-        net.pose_decoder.conv2.reset_parameters()
+    out = net(torch.rand(1, 3, H, W), torch.rand(1, 3, H, W))
+    torch.testing.assert_close(out.T, translation_matrix(torch.tensor([[0.001, -0.002, 0.003]])))
 
 
 def test_parameter_counts_match_the_reference() -> None:
-    # squeeze 512*256+256, two 3x3 256*256*9+256, 1x1 256*12+12 (spec §5.5); intrinsics 2*(256*2)
+    # squeeze 512*256+256, two 3x3 256*256*9+256, 1x1 256*12+12 (BeileiCui/EndoDAC `networks/decoders/pose_decoder.py`); intrinsics 2*(256*2)
     assert sum(p.numel() for p in PoseDecoder().parameters()) == 131_328 + 2 * 590_080 + 3_084 == 1_314_572
     assert sum(p.numel() for p in IntrinsicsDecoder().parameters()) == 1_024
 
@@ -88,7 +85,6 @@ def test_parameter_counts_match_the_reference() -> None:
 def test_intrinsics_at_init_are_ln2_plus_half_times_size(net: PoseIntrinsicsNet) -> None:
     net.eval()
     out = net(torch.rand(2, 3, H, W), torch.rand(2, 3, H, W))
-    net.train()
     size = torch.tensor([W, H], dtype=torch.float32)
     torch.testing.assert_close(out.focal / size, torch.full((2, 2), math.log(2) + 0.5), atol=0.06, rtol=0)
     torch.testing.assert_close(out.principal_point / size, torch.full((2, 2), 0.5), atol=0.06, rtol=0)
@@ -173,7 +169,7 @@ def test_encoder_sees_source_then_target(net: PoseIntrinsicsNet) -> None:
         net(source, target)
     finally:
         hook.remove()
-    torch.testing.assert_close(seen[0], torch.cat([source, target], dim=1))  # [f, 0], spec §4.2
+    torch.testing.assert_close(seen[0], torch.cat([source, target], dim=1))  # [f, 0], as BeileiCui/EndoDAC `trainer_end_to_end.py`
 
 
 def test_pose_and_intrinsics_are_float32_under_autocast(net: PoseIntrinsicsNet) -> None:

@@ -11,13 +11,24 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from recipe_fixtures import (
+    constant_floor_by_hand,
+    no_traceback_one_line,
+    tiny_config,
+    tiny_synthetic,
+)
 from safetensors.torch import load_file
 
 from endodac_recipe.checkpointing import load_checkpoint
-from endodac_recipe.config import TrainConfig
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
+from endodac_recipe.data.errors import DataError
 from endodac_recipe.system import build_system
-from endodac_recipe.training import RunFiles, TrainingDivergedError, load_trained_system, train
-from recipe_fixtures import tiny_config, tiny_synthetic
+from endodac_recipe.training import (
+    RunFiles,
+    TrainingDivergedError,
+    load_trained_system,
+    train,
+)
 
 
 @pytest.fixture(scope="module")
@@ -187,7 +198,7 @@ def test_data_path_without_usable_frames(tmp_path: Path) -> None:
     empty = tmp_path / "frames"
     empty.mkdir()
     config = tiny_config(empty, tmp_path / "run", data="folder")
-    with pytest.raises(Exception, match=str(empty).replace("/", ".")):
+    with pytest.raises(DataError, match=str(empty).replace("/", ".")):
         train(config, quiet=True)
     assert not (tmp_path / "run" / "checkpoints").exists()
 
@@ -195,7 +206,8 @@ def test_data_path_without_usable_frames(tmp_path: Path) -> None:
 def test_adapter_config_that_matches_nothing(data: Path, tmp_path: Path) -> None:
     from endodac_recipe.system import adapt_depth_net, build_base_depth_net
 
-    config = tiny_config(data, tmp_path / "run", rank=0)
+    config = tiny_config(data, tmp_path / "run")
+    config.rank = 0  # past the config's own check, to reach dvlora's
     with pytest.raises(ValueError, match="r must be a positive integer"):
         adapt_depth_net(build_base_depth_net(config), config)
     import dvlora
@@ -205,17 +217,19 @@ def test_adapter_config_that_matches_nothing(data: Path, tmp_path: Path) -> None
         apply_dvlora(build_base_depth_net(config), dvlora.DVLoraConfig(target_modules=["nope"]))
 
 
+def _two_processes(*command: str, cwd: Path, **env: str) -> subprocess.CompletedProcess:
+    """Two CPU processes of ``command`` (a script or ``-m module``) through torchrun, as accelerate's CPU
+    data parallel needs: ``accelerate launch --cpu`` starts one process whatever --num_processes says."""
+    environment = dict(os.environ, PYTHONUNBUFFERED="1", ACCELERATE_USE_CPU="true", OMP_NUM_THREADS="1", **env)
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           *command], cwd=cwd, env=environment, capture_output=True, text=True, timeout=1200, check=False)
+
+
 def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path: Path) -> None:
     flags = [*_common_flags(data), "--max-steps", "3", "--warmup-steps", "2", "--batch-size", "4", "--export", "off"]
     single = _cli(*flags, "--output-dir", str(tmp_path / "one"), cwd=tmp_path)
     assert single.returncode == 0, single.stderr[-3000:]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    double = subprocess.run(
-        [sys.executable, "-m", "accelerate.commands.launch", "--num_processes", "2", "--cpu", "--num_machines", "1",
-         "--mixed_precision", "no", "--dynamo_backend", "no", "-m", "endodac_recipe.train", *flags,
-         "--output-dir", str(tmp_path / "two")],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200,
-    )
+    double = _two_processes("-m", "endodac_recipe.train", *flags, "--output-dir", str(tmp_path / "two"), cwd=tmp_path)
     assert double.returncode == 0, double.stderr[-4000:]
     a, b = _trained(tmp_path / "one"), _trained(tmp_path / "two")
     assert a.keys() == b.keys()
@@ -239,6 +253,14 @@ def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_p
     assert first.returncode == 0, first.stderr[-3000:]
     # the evaluation after training: the paper's table printed and written, learned intrinsics in the export
     assert "| Abs Rel" in first.stdout and (run / "metrics.json").is_file() and (run / "metrics.md").is_file()
+    # ... with the constant-depth floor on the same frames, and the plain sentence that the DepthNet was random
+    depth = json.loads((run / "metrics.json").read_text())["depth"][0]
+    floor = constant_floor_by_hand(data, height=64, width=96)
+    assert depth["constant_depth_floor"].keys() == depth["metrics"].keys() == floor.keys()
+    assert depth["constant_depth_floor"] == pytest.approx(floor, rel=1e-9, abs=1e-12)
+    assert "| constant depth floor, synthetic (test) | " + f"{floor['abs_rel']:.3f}" in (run / "metrics.md").read_text()
+    assert RANDOM_WEIGHTS_NOTE in first.stdout and RANDOM_WEIGHTS_NOTE in (run / "metrics.md").read_text()
+    assert json.loads((run / "training_summary.json").read_text())["note"] == RANDOM_WEIGHTS_NOTE
     exported = json.loads((run / "export" / "endodac_export.json").read_text())["adapters"]["default"]
     assert exported["intrinsics"] is not None and len(exported["intrinsics"]) == 4
     again = _cli("--output-dir", str(run), "--resume", "--max-steps", "3", cwd=tmp_path)
@@ -248,3 +270,107 @@ def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_p
     assert '"step": 3' in info
     changed = _cli("--output-dir", str(run), "--resume", "--max-steps", "4", "--lr", "0.5", cwd=tmp_path)
     assert changed.returncode != 0 and "other options" in changed.stderr
+
+
+def test_a_refused_resume_leaves_the_run_folder_untouched(data: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    train(tiny_config(data, run, max_steps=1), quiet=True)
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    with pytest.raises(ValueError, match=r"other options \(batch_size: 2 -> 4\)"):
+        train(tiny_config(data, run, max_steps=2, batch_size=4, resume=True), quiet=True)
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    # so the run's own options still resume it
+    assert train(tiny_config(data, run, max_steps=2, resume=True), quiet=True).steps == 2
+
+
+def test_stale_temporary_files_are_removed_on_start_and_on_resume(data: Path, tmp_path: Path) -> None:
+    run = RunFiles(tmp_path / "run")
+    # as left by a process killed in the middle of its first checkpoint and of writing the base
+    for path in (run.checkpoint, run.base_weights):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        (path.parent / f".{path.name}.k9x2ab.tmp").write_bytes(b"half a file")
+    (run.checkpoint.parent / "notes.txt").write_text("not ours")
+    train(tiny_config(data, run.root, max_steps=1), quiet=True)
+    assert not list(run.root.rglob("*.tmp")) and (run.checkpoint.parent / "notes.txt").is_file()
+    (run.checkpoint.parent / ".last.pt.q81zz0.tmp").write_bytes(b"half a file")
+    train(tiny_config(data, run.root, max_steps=2, resume=True), quiet=True)
+    assert not list(run.root.rglob("*.tmp"))
+
+
+def test_every_process_draws_new_augmentation_each_epoch(tmp_path: Path) -> None:
+    from recipe_fixtures import TINY_SYNTHETIC
+
+    from endodac_recipe.data import ensure_synthetic_dataset
+    from endodac_recipe.data.synthetic import SyntheticConfig
+
+    # 2 training sequences of 8 frames: 12 samples, 3 global batches of 4 per epoch; 4 steps reach epoch 1.
+    small = ensure_synthetic_dataset(tmp_path / "data", SyntheticConfig(**{**TINY_SYNTHETIC, "num_frames": 32}))
+    script = tmp_path / "record_draws.py"
+    script.write_text(
+        "import os, sys\n"
+        "from endodac_recipe.data.frames import TrainFrameDataset\n"
+        "draw = TrainFrameDataset._rng\n"
+        "def record(self, index):\n"
+        "    with open(os.environ['DRAWS'] + '.' + os.environ.get('RANK', '0'), 'a') as f:\n"
+        "        f.write(f'{self.epoch} {index}\\n')\n"
+        "    return draw(self, index)\n"
+        "TrainFrameDataset._rng = record\n"
+        "from endodac_recipe.train import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    flags = [*_common_flags(small), "--max-steps", "4", "--warmup-steps", "2", "--batch-size", "4", "--export", "off",
+             "--lighting", "off", "--output-dir", str(tmp_path / "run")]
+    result = _two_processes(str(script), *flags, cwd=tmp_path, DRAWS=str(tmp_path / "draws"))
+    assert result.returncode == 0, result.stderr[-4000:]
+    assert sorted(p.name for p in tmp_path.glob("draws.*")) == ["draws.0", "draws.1"]  # two processes loaded data
+    for rank in ("0", "1"):
+        draws = [tuple(map(int, line.split())) for line in (tmp_path / f"draws.{rank}").read_text().splitlines()]
+        assert {epoch for epoch, _ in draws} == {0, 1}, (rank, draws)
+
+
+def _random_bytes(path: Path) -> None:
+    path.write_bytes(bytes(range(256)) * 8)
+
+
+def _bare_tensor(path: Path) -> None:
+    torch.save(torch.zeros(3), path)
+
+
+def _code(path: Path) -> None:
+    torch.save({"weights": _RunsCode(str(path) + ".ran")}, path)
+
+
+class _RunsCode:
+    """Unpickling this would create a file: a checkpoint that runs code."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (_random_bytes, "is not a Depth Anything checkpoint: not a file written by torch.save"),
+        (_bare_tensor, "is not a Depth Anything checkpoint: it holds a Tensor, not a state dict"),
+        (_code, "holds objects other than tensors and was not unpickled for safety"),
+    ],
+)
+def test_weights_that_are_not_a_checkpoint_are_named(data: Path, tmp_path: Path, make, message: str) -> None:
+    weights = tmp_path / "depth_anything_vits14.pth"
+    make(weights)
+    with pytest.raises(ValueError, match=f"{weights}.* {message}"):
+        train(tiny_config(data, tmp_path / "run", weights=str(weights)), quiet=True)
+    assert not (tmp_path / "run").exists() and not Path(str(weights) + ".ran").exists()
+
+
+def test_weights_that_run_code_end_the_command_with_one_line(data: Path, tmp_path: Path) -> None:
+    weights = tmp_path / "depth_anything_vits14.pth"
+    _code(weights)
+    result = _cli(*_common_flags(data), "--weights", str(weights), "--output-dir", str(tmp_path / "run"), cwd=tmp_path,
+                  timeout=300)
+    line = no_traceback_one_line(result.stderr)
+    assert result.returncode == 2 and line.startswith(f"error: {weights} holds objects other than tensors"), result.stderr
+    assert not (tmp_path / "run").exists() and not Path(str(weights) + ".ran").exists()

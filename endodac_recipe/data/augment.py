@@ -4,7 +4,7 @@ With probability 0.5 every frame of a sample is mirrored; with probability 0.5 a
 brightness, contrast and saturation factors in [0.8, 1.2] and a hue shift in [-0.1, 0.1], applied in
 a random order, produces ``color_aug``. **One draw is shared by all frames of a sample**, as in
 monodepth2 and AF-SfMLearner (the paper follows their augmentations). EndoDAC's code instead builds a
-``ColorJitter`` object whose factors are redrawn for every frame and scale (spec §4.1, §6 item 9);
+``ColorJitter`` object whose factors are redrawn for every frame and scale (EndoDAC ``datasets/mono_dataset.py``);
 that is not reproduced here.
 
 The jitter operations are PIL's (``ImageEnhance`` and an HSV hue rotation), which is what torchvision's

@@ -1,4 +1,4 @@
-"""C3VD for zero-shot depth evaluation (EndoDAC ``c3vd_dataset.py``, spec §3).
+"""C3VD for zero-shot depth evaluation (EndoDAC ``datasets/c3vd_dataset.py``).
 
 Layout: ``<root>/<video>/<idx>_color.png`` with ``<idx>_depth.tiff`` (16-bit; 0..65535 maps
 linearly to 0..100 mm). Videos and frames are sorted by name. Image and ground truth are cropped to

@@ -1,4 +1,5 @@
-"""Hamlyn, rectified release (Endo-Depth-and-Motion), for zero-shot depth evaluation (spec §2).
+"""Hamlyn, rectified release (Endo-Depth-and-Motion), for zero-shot depth evaluation (EndoDAC
+``datasets/hamlyn_dataset.py``).
 
 Layout: ``<root>/rectifiedXX/image01/<stem>.jpg`` with ``depth01/<stem>.png`` (uint16, mm); the
 tracking release's ``color/`` + ``depth/`` folders are accepted too. Sequences are sorted by name and
@@ -24,7 +25,7 @@ from .samples import DepthEvalSample
 
 __all__ = ["HAMLYN_CROP_BOX", "HAMLYN_DEPTH_CAP_MM", "HamlynDepthEvalDataset", "read_uint16_depth_png"]
 
-#: Evaluation caps (mm) as EndoDAC (spec §2.3; EDaM uses 1-300 mm).
+#: Evaluation caps (mm) as EndoDAC (``evaluate_depth.py``; EDaM uses 1-300 mm).
 HAMLYN_DEPTH_CAP_MM: tuple[float, float] = (1e-3, 150.0)
 #: PIL crop box for sequences numbered above 13 (720x288 frames -> 410x288).
 HAMLYN_CROP_BOX: tuple[int, int, int, int] = (180, 0, 590, 288)

@@ -3,7 +3,7 @@
 These replace the reference's ``inputs[("color", f, s)]`` dictionaries. Only scale 0 of the images
 is produced here (PIL LANCZOS from the raw frame); the trainer builds the lower scales itself. K is
 given for every scale s = 0..S-1 as in monodepth2: row 0 of the normalised K times W // 2^s, row 1
-times H // 2^s (spec §1.6).
+times H // 2^s (``datasets/mono_dataset.py``).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ __all__ = [
     "intrinsics_pyramid",
 ]
 
-#: The single normalised K that AF-SfMLearner and EndoDAC use for every SCARED frame (spec §1.6):
+#: The single normalised K that AF-SfMLearner and EndoDAC use for every SCARED frame (``datasets/scared_dataset.py``):
 #: fx = 0.82 W, fy = 1.02 H, cx = 0.5 W, cy = 0.5 H. Also the initial guess for unknown cameras.
 SCARED_NORMALIZED_K: np.ndarray = np.array(
     [[0.82, 0.0, 0.5, 0.0], [0.0, 1.02, 0.5, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
@@ -239,7 +239,7 @@ def collate_depth_eval(samples: Sequence[DepthEvalSample]) -> DepthEvalBatch:
 
 @dataclass
 class PosePairSample:
-    """One pose-evaluation pair (spec §1.9).
+    """One pose-evaluation pair (EndoDAC ``evaluate_pose.py``).
 
     Attributes:
         target: (3, H, W) float32 in [0, 1], frame k.

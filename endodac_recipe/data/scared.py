@@ -1,4 +1,4 @@
-"""SCARED in the AF-SfMLearner layout (spec §1.2-§1.9), also written by the synthetic generator.
+"""SCARED in the AF-SfMLearner layout (ShuweiShao/AF-SfMLearner ``datasets/scared_dataset.py``, ``splits/endovis/``), also written by the synthetic generator.
 
 Layout under the data root::
 
@@ -48,7 +48,7 @@ __all__ = [
     "write_split_file",
 ]
 
-#: Evaluation caps (mm) for SCARED and the synthetic data (spec §1.8).
+#: Evaluation caps (mm) for SCARED and the synthetic data (``evaluate_depth.py``).
 SCARED_DEPTH_CAP_MM: tuple[float, float] = (1e-3, 150.0)
 
 #: Split names -> file names in the splits folder.
@@ -181,7 +181,7 @@ def read_frame_calibration_K(path: Path | str, *, context: str | None = None) ->
 
 
 def relative_pose(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
-    """T = P_b P_a^-1 for world-to-camera poses: maps camera-a coordinates into camera-b (spec §1.9)."""
+    """T = P_b P_a^-1 for world-to-camera poses: maps camera-a coordinates into camera-b (``export_gt_pose.py``)."""
     return pose_b @ np.linalg.inv(pose_a)
 
 
@@ -399,7 +399,7 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
 
 
 class ScaredPosePairDataset(Dataset[PosePairSample]):
-    """Pose evaluation pairs from ``test_files_<sequence>.txt`` (spec §1.9).
+    """Pose evaluation pairs from ``test_files_<sequence>.txt`` (EndoDAC ``evaluate_pose.py``).
 
     Line k gives target = frame k, source = frame k + 1 and the ground truth
     T_k = P_b P_a^-1 with P_a = camera-pose of ``frame_data{k-1:06d}.json`` and P_b of
@@ -496,7 +496,7 @@ def export_gt_depths(
     output: Path | str | None = None,
     compress: bool = True,
 ) -> Path:
-    """Write ``gt_depths.npz`` (key ``"data"``, (N, H0, W0) float32 mm) in split-file order (spec §1.7).
+    """Write ``gt_depths.npz`` (key ``"data"``, (N, H0, W0) float32 mm) in split-file order (``export_gt_depth.py``).
 
     Default output: next to the split file. ``compress=False`` stores the array (as ``np.savez``);
     both read back with ``np.load(path)["data"]``.

@@ -1,4 +1,5 @@
-"""Turn the raw SCARED release into the AF-SfMLearner layout (``prepare scared``), spec §1.1-§1.3.
+"""Turn the raw SCARED release into the AF-SfMLearner layout (``prepare scared``): the raw
+release as read by dimitrisPs/scared_toolkit, the split files of AF-SfMLearner ``splits/endovis/``.
 
 Raw input, per keyframe: ``dataset_N/keyframe_M/data/`` with ``rgb.mp4`` (left view stacked on top
 of the right one), ``scene_points.tar.gz`` (``scene_points%06d.tiff``, 0-based) and

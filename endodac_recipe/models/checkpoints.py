@@ -1,6 +1,7 @@
 """Strict loading of Depth Anything v1 / v2 weights into :class:`~endodac_recipe.models.DepthNet`.
 
-Accepted inputs (no download; see ``shared/specs/checkpoint_spec.md``):
+Accepted inputs (no download; layouts of LiheYoung/Depth-Anything, DepthAnything/Depth-Anything-V2 and
+transformers ``models/depth_anything/``):
 
 - an official ``depth_anything_vit{s,b,l}14.pth`` (v1) or ``depth_anything_v2_vit{s,b,l}.pth`` (v2):
   a plain state dict with ``pretrained.*`` and ``depth_head.*`` keys, read with ``weights_only=True``;
@@ -18,6 +19,7 @@ not match the model exactly raises :class:`CheckpointMismatchError` naming the k
 from __future__ import annotations
 
 import json
+import pickle
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -85,10 +87,24 @@ class _RawCheckpoint:
 
 def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
     if path.suffix == ".safetensors":
-        return safetensors.torch.load_file(str(path), device="cpu")
-    obj = torch.load(str(path), map_location="cpu", weights_only=True)
-    if not isinstance(obj, Mapping):
-        raise TypeError(f"{path} holds a {type(obj).__name__}, not a state dict")
+        try:
+            return safetensors.torch.load_file(str(path), device="cpu")
+        except (safetensors.SafetensorError, OSError) as error:
+            raise ValueError(f"{path} is not a Depth Anything checkpoint: not a readable safetensors file ({error}).") from None
+    try:
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        if "global" in str(error).lower():  # weights_only refused a class or function the file names
+            raise ValueError(
+                f"{path} holds objects other than tensors and was not unpickled for safety (loading it could run "
+                "code); a Depth Anything checkpoint is a plain state dict of tensors."
+            ) from None
+        raise ValueError(f"{path} is not a Depth Anything checkpoint: not a file written by torch.save.") from None
+    except (RuntimeError, EOFError, OSError) as error:  # e.g. a truncated zip archive
+        first_line = (str(error).splitlines() or [type(error).__name__])[0]
+        raise ValueError(f"{path} is not a Depth Anything checkpoint: not a readable torch file ({first_line}).") from None
+    if not isinstance(obj, Mapping):  # a bad file is bad input (ValueError), as for every other file check
+        raise ValueError(f"{path} is not a Depth Anything checkpoint: it holds a {type(obj).__name__}, not a state dict.")  # noqa: TRY004
     for wrapper in ("model", "state_dict"):
         if wrapper in obj and isinstance(obj[wrapper], Mapping):
             raise ValueError(
@@ -97,7 +113,7 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
             )
     bad = [k for k, v in obj.items() if not isinstance(v, torch.Tensor)]
     if bad:
-        raise TypeError(f"{path} has non-tensor entries {bad[:_SHOW]}; expected a plain state dict")
+        raise ValueError(f"{path} is not a Depth Anything checkpoint: non-tensor entries {bad[:_SHOW]}; expected a plain state dict.")
     return dict(obj)
 
 
@@ -264,7 +280,8 @@ _HF_EMBED = {
 
 
 def _hf_source(key: str, v5_names: bool) -> _Source:
-    """The HF key(s) an official key comes from (``checkpoint_spec.md`` §4.1, and §6 step 5)."""
+    """The HF key(s) an official key comes from: transformers' ``convert_depth_anything_to_hf.py`` renames in
+    reverse (q, k, v rows concatenated into qkv), with the on-disk or the transformers-5 attention names."""
     if key in _HF_EMBED:
         return (_HF_EMBED[key],), _single
     if m := re.fullmatch(r"pretrained\.blocks\.(\d+)\.(.+)", key):

@@ -1,7 +1,7 @@
 """AF-SfMLearner lighting modules: optical-flow ("position") and appearance-flow ("transform") nets.
 
 EndoDAC uses them "to compensate for the inconsistent lighting problem" (paper §2, after Shao et
-al.). Behaviour as ``data_eval_spec.md`` §4.3:
+al.). Behaviour as ShuweiShao/AF-SfMLearner ``networks/`` and ``trainer_end_to_end.py``:
 
 - :class:`OpticalFlowNet`: ResNet-18 on two stacked frames and a U-Net decoder (channels
   16, 32, 64, 128, 256, skips, bilinear x2 upsampling as EndoDAC) with a 3x3 convolution per
@@ -245,7 +245,7 @@ def compute_lighting_terms(
     source_aug: Tensor | None = None,
     occlusion_threshold: float = 0.95,
 ) -> LightingTerms:
-    """Registration, occlusion mask and refined target for one source frame f (spec §4.3).
+    """Registration, occlusion mask and refined target for one source frame f (AF-SfMLearner ``trainer_end_to_end.py``).
 
     - Forward flow F_f = position_net([f_aug, 0_aug]); W_f^s = flow_warp(I_f, up(F_f^s)).
     - Reverse flow position_net([0_aug, f_aug]) at scale 0, upsampled, forward-splatted:

@@ -2,7 +2,8 @@
 
 Paper §2 ("Pose-Intrinsics Net"): a ResNet encoder takes two adjacent colour images and two
 separate decoders output the 6-DoF relative pose and the intrinsics. Architecture as EndoDAC's
-``PoseDecoder`` and ``IntrinsicsHead`` (``data_eval_spec.md`` §5.5):
+``PoseDecoder`` and ``IntrinsicsHead`` (BeileiCui/EndoDAC ``networks/decoders/pose_decoder.py``,
+``intrinsics_decoder.py``):
 
 - encoder: timm ``resnet18`` on the 6-channel stack [source, target], images in [0, 1] with no
   normalisation; the last feature map is (B, 512, H/32, W/32).
@@ -255,7 +256,7 @@ class PoseIntrinsicsNet(nn.Module):
         """Relative pose and intrinsics for one source frame.
 
         The input order is [source, target] for both neighbours, with no inversion (EndoDAC,
-        spec §4.2 and §7).
+        EndoDAC ``trainer_end_to_end.py``; monodepth2 inverts for f < 0).
 
         Args:
             source: (B, 3, H, W) source frame f in [0, 1] (colour-augmented in training).
