@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# The prepared GPU benchmark: one call on the lent machine (at most ~9 minutes), figures into
-# benchmarks/README.md with the card's name. The lent machine reaches no package registry, so nothing is
-# installed: the image's own python (torch, timm, peft, transformers, accelerate, safetensors are there)
-# runs the tree with PYTHONPATH=. It prints the versions it found and refuses (exit 3) if peft's version
+# The GPU benchmark, one command of at most ~9 minutes on a machine with an NVIDIA GPU; record its figures
+# in benchmarks/README.md with the card's name (printed first), the date and this command. It installs
+# nothing (such machines may reach no package registry): the machine's own python, with torch, timm, peft,
+# transformers, accelerate and safetensors installed, runs the tree with PYTHONPATH=. It prints the versions it found and refuses (exit 3) if peft's version
 # is outside the bound in pyproject.toml: DV-LoRA plugs into PEFT internals tested on that minor only.
 #
-#   benchmarks/run_gpu.sh                 # on the lent machine: cuda, bf16, the sizes of the issue
+#   benchmarks/run_gpu.sh                 # on the GPU machine: cuda, bf16, the paper's sizes
 #   DEVICE=cpu TINY=1 benchmarks/run_gpu.sh   # the same script on a CPU with tiny sizes (its test)
 #
 # Writes $OUT/gpu_benchmarks.md (OUT defaults to benchmarks/out) and prints the same on stdout.
@@ -36,11 +36,11 @@ print("versions: " + ", ".join(f"{k} {v or 'MISSING'}" for k, v in found.items()
 missing = [k for k, v in found.items() if v is None]
 if missing:
     print(f"refusing to run: {', '.join(missing)} not installed in this python ({sys.executable}); "
-          "carry wheels beside the tree (see the device README) or use another python (PYTHON=...)", file=sys.stderr)
+          "put wheels of them on PYTHONPATH or use another python (PYTHON=...)", file=sys.stderr)
     sys.exit(3)
 if not deps["peft"].specifier.contains(found["peft"], prereleases=True):
     print(f"refusing to run: peft {found['peft']} is outside pyproject.toml's bound peft{deps['peft'].specifier}; "
-          "DV-LoRA is tested on that minor only: carry a matching peft wheel (device README) and put it on PYTHONPATH",
+          "DV-LoRA is tested on that minor only: put a matching peft on PYTHONPATH",
           file=sys.stderr)
     sys.exit(3)
 import torch
