@@ -52,6 +52,7 @@ from endodac_recipe.exporting import model_of_run  # noqa: E402
 from endodac_recipe.foundation import Foundation, FoundationConfig, build_foundation, zero_shot_summaries  # noqa: E402
 from endodac_recipe.metrics import DepthProtocol  # noqa: E402
 from endodac_recipe.models import load_depth_anything, parameter_breakdown  # noqa: E402
+from endodac_recipe.relative_depth import align_disparity_to_depth  # noqa: E402
 from endodac_recipe.training import train  # noqa: E402
 
 VARIANTS = ("constant", "zero_shot", "full", "lora", "dvlora", "endodac", "endodac_no_lighting",
@@ -143,22 +144,30 @@ def _inference_ms(predict, frame: torch.Tensor, repeats: int = 5) -> float:
     return 1000 * statistics.median(times)
 
 
-def _untrained_row(variant: str, foundation: Foundation, target: Path, frame: torch.Tensor) -> dict[str, Any]:
+def _untrained_row(variant: str, foundation: Foundation, target: Path, frame: torch.Tensor,
+                   gt: np.ndarray) -> dict[str, Any]:
     f = foundation.config
     net = load_depth_anything(foundation.weights, version=f.version, vit_size=f.vit_size).eval()
-    zero_shot, floor = zero_shot_summaries(net, target, f.height, f.width)
-    summary = zero_shot if variant == "zero_shot" else floor
+    summaries = zero_shot_summaries(net, target, f.height, f.width)
+    row: dict[str, Any] = {"variant": variant, "ate": None, "intrinsics_error_pct": None, "trainable_params": 0,
+                           "train_ms_per_step": None}
     if variant == "zero_shot":
+        # The affine-invariant protocol (scale and shift aligned), the favourable one for this row; EndoDAC's
+        # median scaling is kept beside it.
+        row.update(summaries.aligned.errors.to_dict())
+        row["median_scaled"] = summaries.median_scaled.errors.to_dict()
+
         def predict(x):
-            return 1.0 / net(x, mode="zero_shot").depth.clamp(min=1e-6)  # relative depth, before median scaling
-        ms = _inference_ms(predict, frame)
+            return net(x, mode="zero_shot").depth.clamp(min=1e-6)
+
+        row["inference_ms_per_frame"] = _inference_ms(predict, frame)
+        disparity = _depth_maps(predict, frame)
+        row["depth_map"] = align_disparity_to_depth(disparity, gt, *ScaredDepthEvalDataset.depth_cap_mm).tolist()
     else:
-        def predict(x):
-            return torch.ones(x.shape[0], x.shape[-2], x.shape[-1])
-        ms = 0.0
-    return {"variant": variant, **summary.errors.to_dict(), "ate": None,
-            "intrinsics_error_pct": None, "trainable_params": 0, "train_ms_per_step": None,
-            "inference_ms_per_frame": ms, "depth_map": _depth_maps(predict, frame).tolist()}
+        row.update(summaries.floor.errors.to_dict())
+        row["inference_ms_per_frame"] = 0.0
+        row["depth_map"] = np.ones_like(gt).tolist()
+    return row
 
 
 def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
@@ -189,7 +198,7 @@ def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: P
 
 
 def run_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
-            frame: torch.Tensor) -> dict[str, Any]:
+            frame: torch.Tensor, gt: np.ndarray) -> dict[str, Any]:
     """One row for one seed, reused from ``out/rows`` when it already finished."""
     path = out / "rows" / f"{variant}-s{seed}.json"
     if path.is_file():
@@ -198,7 +207,7 @@ def run_row(variant: str, preset: Preset, foundation: Foundation, target: Path, 
     if variant in TRAINED:
         row = _trained_row(variant, preset, foundation, target, out, seed, frame)
     else:
-        row = _untrained_row(variant, foundation, target, frame)
+        row = _untrained_row(variant, foundation, target, frame, gt)
     row["seed"] = seed
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(row))
@@ -342,7 +351,8 @@ def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, se
         for seed in variant_seeds:
             if progress:
                 print(f"[{time.perf_counter() - start:7.0f} s] {variant} (seed {seed})", flush=True)
-            per_variant.setdefault(variant, []).append(run_row(variant, preset, foundation, target, output, seed, sample.image))
+            per_variant.setdefault(variant, []).append(run_row(variant, preset, foundation, target, output, seed, sample.image,
+                                                                 sample.depth_gt.numpy()))
     rows = [aggregate(v, runs) for v, runs in per_variant.items()]
     maps = {v: np.asarray(runs[0]["depth_map"]) for v, runs in per_variant.items()}
     protocol = DepthProtocol("synthetic", "test", *test.depth_cap_mm).describe()
@@ -353,10 +363,13 @@ def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, se
         "steps": preset.steps,
         "seeds": list(seeds),
         "foundation": {"config": foundation.config.to_dict(), "source_zero_shot": foundation.source_zero_shot,
-                       "source_floor": foundation.source_floor, "minutes": foundation.seconds / 60},
+                       "source_floor": foundation.source_floor, "minutes": foundation.seconds / 60,
+                       "file": foundation.weights.name},
         "target": {"config": target_config.to_dict(), "frames_test": len(test),
                    "description": _describe_target(target_config, foundation)},
-        "protocol": "Depth: " + protocol + ". ATE: 5-frame snippets, mean over the two target pose sequences.",
+        "protocol": "Depth: " + protocol + "; the zero_shot row instead aligns its affine-invariant disparity in scale "
+        "and shift (least squares) before inverting (its median-scaled figures are under 'median_scaled'). "
+        "ATE: 5-frame snippets, mean over the two target pose sequences.",
         "rows": rows,
     }
     result["expectations"] = expectations({r["variant"]: r for r in rows})

@@ -45,11 +45,11 @@ from endodac_recipe.foundation_options import (
     FoundationConfig,
     depth_anything_file_name,
 )
-from endodac_recipe.metrics import DepthEvaluation, DepthProtocol, DepthSummary
+from endodac_recipe.metrics import DepthEvaluation, DepthProtocol, DepthSummary, NoValidDepthError
 from endodac_recipe.models import build_depth_net, depth_anything_state_dict
 from endodac_recipe.models.depth_net import DepthNet
 from endodac_recipe.models.pose_intrinsics import POSE_SCALE, PoseIntrinsicsNet
-from endodac_recipe.relative_depth import affine_invariant_loss, depth_to_disparity
+from endodac_recipe.relative_depth import affine_invariant_loss, align_disparity_to_depth, depth_to_disparity
 
 
 @dataclass(frozen=True)
@@ -230,31 +230,60 @@ def train_pose_encoder(config: FoundationConfig, source: Path, state_dir: Path, 
 
 
 # --------------------------------------------------------------------------- evaluation and files
+@dataclass(frozen=True)
+class ZeroShotSummaries:
+    """Depth metrics of a zero-shot head and of the constant floor on the same frames."""
+
+    aligned: DepthSummary  # relative disparity aligned in scale and shift (the affine-invariant protocol)
+    median_scaled: DepthSummary  # inverted, then per-image median scaling (EndoDAC's protocol, §3.1)
+    floor: DepthSummary  # a constant depth, median-scaled
+
+
 @torch.no_grad()
 def zero_shot_summaries(net: DepthNet, root: Path, height: int, width: int, split: str = "test",
-                        batch_size: int = 8) -> tuple[DepthSummary, DepthSummary]:
-    """(zero-shot head, constant floor) depth metrics on ``split`` of a synthetic data set.
+                        batch_size: int = 8) -> ZeroShotSummaries:
+    """Zero-shot depth metrics on ``split`` of a synthetic data set, under both protocols, and the floor.
 
-    The head's output is relative disparity; like every row of EndoDAC's Table 1 (§3.2, "median
-    scaling") it is inverted and median-scaled, with no shift fitted. The floor is a constant depth,
-    median-scaled, on the same frames.
+    The head's output is an affine-invariant disparity, so its own protocol aligns scale and shift in
+    disparity (:func:`~endodac_recipe.relative_depth.align_disparity_to_depth`); EndoDAC's Table 1
+    median-scales every row, which leaves the shift in (a constant offset of the disparity distorts the
+    inverted depth). Both are reported; the aligned one is the zero-shot row's (the favourable choice).
     """
     dataset = ScaredDepthEvalDataset(root, height=height, width=width, split=split, intrinsics_from_frame_data=True)
-    protocol = DepthProtocol("synthetic", split, *dataset.depth_cap_mm)
-    model, floor = DepthEvaluation(protocol), DepthEvaluation(protocol)
+    caps = dataset.depth_cap_mm
+    protocol = DepthProtocol("synthetic", split, *caps)
+    aligned = DepthEvaluation(DepthProtocol("synthetic", split, *caps, median_scaling=False, resize="depth"))
+    median, floor = DepthEvaluation(protocol), DepthEvaluation(protocol)
     net.eval()
     for start in range(0, len(dataset), batch_size):
         batch = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
         disparity = net(torch.stack([s.image for s in batch]), mode="zero_shot").depth.float().clamp(min=1e-6)
         for sample, disp in zip(batch, disparity):
             gt = sample.depth_gt.numpy()
-            model.add_frame(gt, disp.numpy(), pred_kind="disparity")
+            try:
+                depth = align_disparity_to_depth(disp.numpy(), gt, *caps)
+            except NoValidDepthError:
+                aligned.n_skipped += 1
+            else:
+                aligned.add_frame(gt, depth, pred_kind="depth")
+            median.add_frame(gt, disp.numpy(), pred_kind="disparity")
             floor.add_frame(gt, np.ones_like(gt), pred_kind="depth")
-    return model.summary(), floor.summary()
+    return ZeroShotSummaries(aligned.summary(), median.summary(), floor.summary())
 
 
 def _metrics(summary: DepthSummary) -> dict[str, float]:
     return {k: float(v) for k, v in summary.errors.to_dict().items()}
+
+
+def source_metrics(summaries: ZeroShotSummaries) -> dict[str, Any]:
+    """The manifest entries of the source test split: zero-shot (aligned, median-scaled) and the floor."""
+    return {
+        "source_zero_shot": _metrics(summaries.aligned),
+        "source_zero_shot_median_scaled": _metrics(summaries.median_scaled),
+        "source_floor": _metrics(summaries.floor),
+        "protocol": "zero-shot: scale and shift aligned in disparity (least squares), then "
+        + summaries.aligned.protocol.describe() + "; median-scaled and floor: " + summaries.floor.protocol.describe(),
+    }
 
 
 def read_foundation(root: Path | str) -> Optional[Foundation]:
@@ -307,7 +336,7 @@ def build_foundation(root: Path | str, config: FoundationConfig | None = None, *
     pose_weights = root / POSE_WEIGHTS_NAME
     encoder = train_pose_encoder(config, source, state_dir, progress)
     save_safetensors(pose_weights, encoder.state_dict())
-    zero_shot, floor = zero_shot_summaries(net, source, config.height, config.width)
+    summaries = zero_shot_summaries(net, source, config.height, config.width)
     manifest = {
         "format": FOUNDATION_FORMAT,
         "config": config.to_dict(),
@@ -315,9 +344,7 @@ def build_foundation(root: Path | str, config: FoundationConfig | None = None, *
         "weights": weights.name,
         "pose_weights": pose_weights.name,
         "source_data": str(source.relative_to(root)) if source.is_relative_to(root) else str(source),
-        "source_zero_shot": _metrics(zero_shot),
-        "source_floor": _metrics(floor),
-        "protocol": zero_shot.protocol.describe(),
+        **source_metrics(summaries),
         "seconds": time.perf_counter() - start,
     }
     (root / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")  # written last: marks it finished
