@@ -90,10 +90,10 @@ PRESETS: dict[str, Preset] = {
         target_frames=90, steps=3, batch_size=2, lr=2e-4, seeds=(0,), num_workers=0,
         notes="pipeline check only; numbers mean nothing at 3 steps",
     ),
-    # Under an hour on 2 CPU cores: 96x128 frames (the ViT at 84x112), 120 steps per trained row.
+    # About 45 minutes on 2 CPU cores: 96x128 frames (the ViT at 84x112), 60 steps per trained row.
     "cpu": Preset(
         foundation=FoundationConfig(height=96, width=128, frames=480, steps=500, pose_steps=120, batch_size=8),
-        target_frames=300, steps=120, batch_size=4, lr=2e-4, seeds=(0,),
+        target_frames=300, steps=60, batch_size=4, lr=2e-4, seeds=(0,),
     ),
     # The paper's sizes for one GPU: ViT-B at 224x280 (frames 256x320), thousands of steps.
     "gpu": Preset(
