@@ -245,7 +245,8 @@ def markdown(result: dict[str, Any]) -> str:
     lines = [
         f"# EndoDAC's tables on synthetic endoscopy ({result['preset']} preset)",
         "",
-        f"Machine: {result['machine']}; {result['minutes']:.1f} minutes; {result['steps']} steps per trained row, "
+        f"Machine: {result['machine']}; this invocation {result['minutes']:.1f} minutes (the foundation took "
+        f"{result['foundation']['minutes']:.1f}; parts finished earlier are reused); {result['steps']} steps per trained row, "
         f"seeds {result['seeds']}. Target domain: {result['target']['description']}",
         "",
         "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | δ<1.25 | ATE | fx % | fy % | cx % | cy % | Train. (M) | train ms/step | infer ms/frame |",

@@ -12,6 +12,7 @@ import pytest
 import torch
 import yaml
 from recipe_fixtures import (
+    TINY_SYNTHETIC,
     constant_floor_by_hand,
     no_traceback_one_line,
     tiny_config,
@@ -154,7 +155,25 @@ def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path
     assert short_config.max_steps == 3 and short_config.batch_size == 2 and short_config.height == 64
 
 
-def test_learns_on_synthetic_sequence(data: Path, tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def rotating_data(tmp_path_factory) -> Path:
+    """The tiny set with a camera that turns about both image axes within each sequence.
+
+    Focal lengths are observable from video only through rotation (Gordon et al., "Depth from Videos in the
+    Wild", ICCV 2019, §3): a translating camera's flow scales with f / Z, which the unknown depth scale
+    absorbs. The default trajectories turn slowly (periods of 120-360 frames), so a 16-frame sequence may
+    barely pitch and fy would not be learnable there.
+    """
+    from endodac_recipe.data import ensure_synthetic_dataset
+    from endodac_recipe.data.synthetic import SyntheticConfig, TrajectoryConfig
+
+    trajectory = TrajectoryConfig(rotation_deg_per_frame=1.5, period_frames=(12.0, 24.0))
+    config = SyntheticConfig(**TINY_SYNTHETIC, trajectory=trajectory)
+    return ensure_synthetic_dataset(tmp_path_factory.mktemp("rotating") / "data", config)
+
+
+def test_learns_on_synthetic_sequence(rotating_data: Path, tmp_path: Path) -> None:
+    data = rotating_data
     config = tiny_config(data, tmp_path / "run", max_steps=100, warmup_steps=60, lr=3e-3, lighting=False, batch_size=4)
     before = build_system(config)
     k0 = before.pose(torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)).K[0]
