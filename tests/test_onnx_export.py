@@ -129,13 +129,17 @@ def test_infer_onnx_writes_the_pytorch_depth_pngs(run: tuple[Path, Path], tmp_pa
     outputs = {}
     for runtime in ("torch", "onnx"):
         out = tmp_path / runtime
-        argv = ["--model", str(export), "--input", str(frame), "--output", str(out), "--no-preview"]
+        argv = ["--model", str(export), "--input", str(frame), "--output", str(out), "--no-preview",
+                "--format", "png", "npy"]
         assert infer_cli.main([*argv, "--runtime", runtime]) == 0
-        outputs[runtime] = _codes(out / f"{frame.stem}_depth.png")
-    torch_codes, onnx_codes = outputs["torch"], outputs["onnx"]
+        outputs[runtime] = (_codes(out / f"{frame.stem}_depth.png"), np.load(out / f"{frame.stem}_depth.npy"))
+    (torch_codes, torch_depth), (onnx_codes, onnx_depth) = outputs["torch"], outputs["onnx"]
     with Image.open(frame) as image:
         assert torch_codes.shape == (image.height, image.width)
-    assert torch_codes.min() > 0 and torch_codes.max() > torch_codes.min()  # a real, non-constant depth map
+    # A real, non-constant depth map (a one-step network varies by less than one 16-bit level, so the float
+    # output is checked for that), the same from both runtimes, and the same 16-bit PNGs within one level.
+    assert torch_codes.min() > 0 and torch_depth.max() > torch_depth.min()
+    assert np.abs(torch_depth - onnx_depth).max() <= 1e-4 * np.abs(torch_depth).max()
     assert np.abs(torch_codes - onnx_codes).max() <= 1
 
     model = load_onnx_model(export)
