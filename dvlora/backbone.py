@@ -183,21 +183,8 @@ _HF_CLASS_NAMES = ("Dinov2Model", "Dinov2Backbone", "Dinov2WithRegistersModel", 
 def _as_hf(path: str, module: nn.Module) -> ViTBackbone | None:
     if type(module).__name__ not in _HF_CLASS_NAMES:
         return None
-    config = module.config
     conv = _unwrap(module.embeddings.patch_embeddings.projection)
-    layers = tuple(module.encoder.layer)
-    return ViTBackbone(
-        family="hf",
-        path=path,
-        module=module,
-        block_paths=tuple(_join(path, f"encoder.layer.{i}") for i in range(len(layers))),
-        blocks=layers,
-        num_prefix_tokens=1 + int(getattr(config, "num_register_tokens", 0) or 0),
-        patch_conv=conv,
-        embed_dim=int(config.hidden_size),
-        block_container="layer",
-        patch_size=_pair(config.patch_size),
-    )
+    return _hf_backbone("hf", path, module, conv, "encoder")
 
 
 _HF_DINOV3_CLASS_NAMES = ("DINOv3ViTModel", "DINOv3ViTBackbone")
@@ -206,16 +193,21 @@ _HF_DINOV3_CLASS_NAMES = ("DINOv3ViTModel", "DINOv3ViTBackbone")
 def _as_hf_dinov3(path: str, module: nn.Module) -> ViTBackbone | None:
     if type(module).__name__ not in _HF_DINOV3_CLASS_NAMES:
         return None
-    config = module.config
     conv = _unwrap(module.embeddings.patch_embeddings)
     if not isinstance(conv, nn.Conv2d):
         return None
-    layers = tuple(module.model.layer)
+    return _hf_backbone("hf_dinov3", path, module, conv, "model")
+
+
+def _hf_backbone(family: str, path: str, module: nn.Module, conv: nn.Conv2d, container: str) -> ViTBackbone:
+    """A transformers ViT whose blocks are ``<container>.layer.<i>`` (Dinov2: ``encoder``, DINOv3: ``model``)."""
+    config = module.config
+    layers = tuple(getattr(module, container).layer)
     return ViTBackbone(
-        family="hf_dinov3",
+        family=family,
         path=path,
         module=module,
-        block_paths=tuple(_join(path, f"model.layer.{i}") for i in range(len(layers))),
+        block_paths=tuple(_join(path, f"{container}.layer.{i}") for i in range(len(layers))),
         blocks=layers,
         num_prefix_tokens=1 + int(getattr(config, "num_register_tokens", 0) or 0),
         patch_conv=conv,
