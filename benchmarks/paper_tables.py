@@ -20,8 +20,10 @@
    ``DIR/paper_tables.png`` (one target test frame, its ground truth and each row's depth; Abs Rel
    per row).
 
-Every finished row is kept in ``DIR/rows/<variant>-s<seed>.json`` and reused, so an interrupted run
-continues where it stopped. Depth metrics use the evaluator's protocol (median scaling, caps) on the
+Every finished row is kept in ``DIR/rows/`` (``<variant>-s<seed>.json``; a trained row's name also
+carries its step budget, ``<variant>-s<seed>-<steps>steps.json``) and reused, so an interrupted run
+continues where it stopped, and ``--steps N`` (another budget than the preset's) adds rows beside
+those of the preset's budget instead of mixing with them. Depth metrics use the evaluator's protocol (median scaling, caps) on the
 target test split; ATE is the 5-frame snippet ATE averaged over the two target pose sequences.
 """
 
@@ -33,7 +35,7 @@ import platform
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional
 
@@ -58,8 +60,10 @@ from endodac_recipe.training import train  # noqa: E402
 VARIANTS = ("constant", "zero_shot", "full", "lora", "dvlora", "endodac", "endodac_no_lighting",
             "endodac_given_intrinsics")
 TRAINED = VARIANTS[2:]
-#: Where the paper's expectation is tested with more than one seed (when the preset has several).
-MULTI_SEED = ("zero_shot", "lora", "endodac")
+#: Where the paper's expectation is tested with more than one seed (when the preset has several). The
+#: zero_shot row trains nothing, so a training seed cannot change it: its only source of variation is the
+#: foundation's own seed, and a second foundation is a preset's largest part (not repeated here).
+MULTI_SEED = ("lora", "endodac")
 METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1")
 INTRINSICS = ("fx", "fy", "cx", "cy")
 #: EndoDAC trains 20 epochs of SCARED (about 38,000 steps at batch 8) with a 5000-step warm-up.
@@ -93,7 +97,7 @@ PRESETS: dict[str, Preset] = {
     # About 45 minutes on 2 CPU cores: 96x128 frames (the ViT at 84x112), 60 steps per trained row.
     "cpu": Preset(
         foundation=FoundationConfig(height=96, width=128, frames=480, steps=500, pose_steps=120, batch_size=8),
-        target_frames=300, steps=60, batch_size=4, lr=2e-4, seeds=(0,),
+        target_frames=300, steps=60, batch_size=4, lr=2e-4, seeds=(0, 1),
     ),
     # The paper's sizes for one GPU: ViT-B at 224x280 (frames 256x320), thousands of steps.
     "gpu": Preset(
@@ -106,6 +110,11 @@ PRESETS: dict[str, Preset] = {
 
 
 # ----------------------------------------------------------------------------- one row
+def row_name(variant: str, preset: Preset, seed: int) -> str:
+    """The file / run-folder name of one row: a trained row's also names its step budget."""
+    return f"{variant}-s{seed}-{preset.steps}steps" if variant in TRAINED else f"{variant}-s{seed}"
+
+
 def row_config(variant: str, preset: Preset, foundation: Foundation, target: Path, run_dir: Path, seed: int) -> TrainConfig:
     """The training options of a trained row: everything equal but what the variant names."""
     f = foundation.config
@@ -172,7 +181,7 @@ def _untrained_row(variant: str, foundation: Foundation, target: Path, frame: to
 
 def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
                  frame: torch.Tensor) -> dict[str, Any]:
-    config = row_config(variant, preset, foundation, target, out / "runs" / f"{variant}-s{seed}", seed)
+    config = row_config(variant, preset, foundation, target, out / "runs" / row_name(variant, preset, seed), seed)
     result = train(config, quiet=True)
     model = model_of_run(result.system, config, result.run_dir)
     report = evaluate_model(model, "synthetic", target, result.run_dir, label=variant, quiet=True)
@@ -200,7 +209,7 @@ def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: P
 def run_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
             frame: torch.Tensor, gt: np.ndarray) -> dict[str, Any]:
     """One row for one seed, reused from ``out/rows`` when it already finished."""
-    path = out / "rows" / f"{variant}-s{seed}.json"
+    path = out / "rows" / f"{row_name(variant, preset, seed)}.json"
     if path.is_file():
         return json.loads(path.read_text())
     torch.manual_seed(seed)
@@ -273,6 +282,9 @@ def expectations(rows: dict[str, dict[str, Any]]) -> list[tuple[str, bool]]:
     for v in TRAINED:
         if v in a and "zero_shot" in a:
             checks.append((f"{v} beats zero_shot", a[v] < a["zero_shot"]))
+    for v in TRAINED:  # not one of the paper's claims: whether the adaptation learned any depth at all
+        if v in a and "constant" in a:
+            checks.append((f"{v} beats the constant floor", a[v] < a["constant"]))
     for v in ("lora", "dvlora", "full"):
         if v in a and "endodac" in a:
             checks.append((f"endodac beats {v}", a["endodac"] < a[v]))
@@ -332,10 +344,22 @@ def machine() -> str:
     return f"{platform.machine()} CPU, {torch.get_num_threads()} threads, torch {torch.__version__}"
 
 
+def output_stem(steps: Optional[int]) -> str:
+    """``paper_tables`` for the preset's budget; ``paper_tables-<N>steps`` for ``--steps N``."""
+    return "paper_tables" if steps is None else f"paper_tables-{steps}steps"
+
+
 def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, seeds: Optional[tuple[int, ...]] = None,
-        progress: bool = True) -> dict[str, Any]:
-    """Build or reuse every part and write the three files; returns the JSON content."""
+        progress: bool = True, steps: Optional[int] = None) -> dict[str, Any]:
+    """Build or reuse every part and write the three files; returns the JSON content.
+
+    ``steps`` replaces the preset's step budget of the trained rows (warm-up scaled with it).
+    """
     preset = PRESETS[preset_name]
+    if steps is not None:
+        if steps < 1:
+            raise ValueError(f"steps must be >= 1, got {steps}")
+        preset = replace(preset, steps=steps)
     seeds = seeds or preset.seeds
     start = time.perf_counter()
     output.mkdir(parents=True, exist_ok=True)
@@ -374,9 +398,10 @@ def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, se
         "rows": rows,
     }
     result["expectations"] = expectations({r["variant"]: r for r in rows})
-    (output / "paper_tables.json").write_text(json.dumps(result, indent=2) + "\n")
-    (output / "paper_tables.md").write_text(markdown(result))
-    figure(output / "paper_tables.png", sample.image, sample.depth_gt.numpy(), maps, rows)
+    stem = output_stem(steps)
+    (output / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
+    (output / f"{stem}.md").write_text(markdown(result))
+    figure(output / f"{stem}.png", sample.image, sample.depth_gt.numpy(), maps, rows)
     return result
 
 
@@ -392,10 +417,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--output", required=True, type=Path, help="Folder for the foundation, data, runs and tables.")
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="Training seeds (default: the preset's).")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="Steps per trained row instead of the preset's (its rows are kept beside the preset's).")
     args = parser.parse_args(argv)
-    result = run(args.preset, args.output, tuple(args.variants), tuple(args.seeds) if args.seeds else None)
+    if args.steps is not None and args.steps < 1:
+        parser.error(f"--steps must be >= 1, got {args.steps}")
+    result = run(args.preset, args.output, tuple(args.variants), tuple(args.seeds) if args.seeds else None,
+                 steps=args.steps)
     print(markdown(result))
-    print(f"wrote {args.output / 'paper_tables.json'}, .md and .png")
+    print(f"wrote {args.output / output_stem(args.steps)}.json, .md and .png")
     return 0
 
 

@@ -41,3 +41,10 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
                             "--output", str(out)], check=True, timeout=300, capture_output=True, text=True)
     assert json.loads((out / "paper_tables.json").read_text())["rows"][5]["abs_rel"] == rows["endodac"]["abs_rel"]
     assert "foundation depth" not in again.stderr  # no training progress bar the second time
+    # Another step budget writes its own rows and tables beside the preset's instead of reusing them.
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "--preset", "smoke", "--output",
+                    str(out), "--steps", "2", "--variants", "constant", "lora"], check=True, timeout=600)
+    other = json.loads((out / "paper_tables-2steps.json").read_text())
+    assert other["steps"] == 2 and [r["variant"] for r in other["rows"]] == ["constant", "lora"]
+    assert (out / "rows" / "lora-s0-2steps.json").is_file() and (out / "rows" / "lora-s0-3steps.json").is_file()
+    assert json.loads((out / "paper_tables.json").read_text())["steps"] == 3  # the preset's tables are untouched
