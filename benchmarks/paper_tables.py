@@ -344,6 +344,48 @@ def machine() -> str:
     return f"{platform.machine()} CPU, {torch.get_num_threads()} threads, torch {torch.__version__}"
 
 
+def retime_inference(output: Path, preset: Preset, repeats: int = 20) -> dict[str, float]:
+    """Time every finished row's inference again, side by side in this one process.
+
+    A row's ``inference_ms_per_frame`` is measured right after its training, so rows trained under
+    different machine load are not comparable; this re-times all of them (the foundation for
+    ``zero_shot``, each run folder's networks for the trained rows) on one target test frame, interleaved
+    over ``repeats`` rounds, and writes the medians into the row files (``inference_retimed``: True).
+    """
+    from endodac_recipe.exporting import load_model
+
+    f = preset.foundation
+    foundation = build_foundation(output / "foundation", f, progress=False)
+    test = ScaredDepthEvalDataset(output / "target", height=f.height, width=f.width, split="test",
+                                  intrinsics_from_frame_data=True)
+    frame = test[0].image[None]
+    predictors: dict[Path, Any] = {}
+    for path in sorted((output / "rows").glob("*.json")):
+        variant = json.loads(path.read_text())["variant"]
+        if variant == "zero_shot":
+            net = load_depth_anything(foundation.weights, version=f.version, vit_size=f.vit_size).eval()
+            predictors[path] = lambda x, net=net: net(x, mode="zero_shot").depth
+        elif variant in TRAINED:
+            model = load_model(output / "runs" / path.stem)
+            predictors[path] = lambda x, model=model: predict_scaled_disparity(model, x)
+    times: dict[Path, list[float]] = {path: [] for path in predictors}
+    with torch.no_grad():
+        for predict in predictors.values():
+            predict(frame)  # warm-up
+        for _ in range(repeats):
+            for path, predict in predictors.items():
+                start = time.perf_counter()
+                predict(frame)
+                times[path].append(time.perf_counter() - start)
+    medians = {}
+    for path, values in times.items():
+        row = json.loads(path.read_text())
+        row["inference_ms_per_frame"] = medians[path.stem] = 1000 * statistics.median(values)
+        row["inference_retimed"] = True
+        path.write_text(json.dumps(row))
+    return medians
+
+
 def output_stem(steps: Optional[int]) -> str:
     """``paper_tables`` for the preset's budget; ``paper_tables-<N>steps`` for ``--steps N``."""
     return "paper_tables" if steps is None else f"paper_tables-{steps}steps"
@@ -419,7 +461,13 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="Training seeds (default: the preset's).")
     parser.add_argument("--steps", type=int, default=None,
                         help="Steps per trained row instead of the preset's (its rows are kept beside the preset's).")
+    parser.add_argument("--retime", action="store_true",
+                        help="re-time the inference of every finished row side by side, then write the tables")
     args = parser.parse_args(argv)
+    if args.retime:
+        preset = PRESETS[args.preset] if args.steps is None else replace(PRESETS[args.preset], steps=args.steps)
+        for name, ms in retime_inference(args.output, preset).items():
+            print(f"{name}: {ms:.1f} ms/frame")
     if args.steps is not None and args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     result = run(args.preset, args.output, tuple(args.variants), tuple(args.seeds) if args.seeds else None,

@@ -48,3 +48,10 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
     assert other["steps"] == 2 and [r["variant"] for r in other["rows"]] == ["constant", "lora"]
     assert (out / "rows" / "lora-s0-2steps.json").is_file() and (out / "rows" / "lora-s0-3steps.json").is_file()
     assert json.loads((out / "paper_tables.json").read_text())["steps"] == 3  # the preset's tables are untouched
+    # --retime times every finished row's inference again in one process and rewrites the tables.
+    subprocess.run([sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "--preset", "smoke", "--output",
+                    str(out), "--retime"], check=True, timeout=600)
+    retimed = {r["variant"]: r for r in json.loads((out / "paper_tables.json").read_text())["rows"]}
+    for variant in ("zero_shot", "endodac"):
+        assert all(run["inference_retimed"] for run in retimed[variant]["runs"])
+        assert retimed[variant]["inference_ms_per_frame"] > 0

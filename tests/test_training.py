@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -172,24 +173,25 @@ def rotating_data(tmp_path_factory) -> Path:
     return ensure_synthetic_dataset(tmp_path_factory.mktemp("rotating") / "data", config)
 
 
+@pytest.mark.slow  # about 2.5 minutes on 2 CPU cores
 def test_learns_on_synthetic_sequence(rotating_data: Path, tmp_path: Path) -> None:
+    from endodac_recipe.intrinsics import run_intrinsics
+
     data = rotating_data
     config = tiny_config(data, tmp_path / "run", max_steps=100, warmup_steps=60, lr=3e-3, lighting=False, batch_size=4)
     before = build_system(config)
-    k0 = before.pose(torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)).K[0]
+    with torch.no_grad():
+        k0 = run_intrinsics(before.pose, config)
     result = train(config, quiet=True)
     # photometric loss (mean of the last 5 steps against the first 5) falls by more than 15 %
     assert result.photometric_end < 0.85 * result.photometric_start, (result.photometric_start, result.photometric_end)
-    # learned fx, fy move from the initial guess ((ln 2 + 0.5) W) toward the true (0.82 W, 1.02 H)
-    from endodac_recipe.data import build_pose_eval_dataset
-
-    pairs = build_pose_eval_dataset("synthetic", data, height=64, width=96)
-    sample = pairs[0]
+    # The run's learned fx / W, fy / H (the mean over its training pairs, as the export reports them, not
+    # one pair's: a single pair's estimate moved with the thread count's float rounding) move from the
+    # initial guess (ln 2 + 0.5) toward the true (0.82, 1.02).
     with torch.no_grad():
-        k1 = result.system.eval().pose(sample.source[None], sample.target[None]).K[0]
-    true = torch.tensor([0.82 * 96, 1.02 * 64])
-    err0 = (torch.stack([k0[0, 0], k0[1, 1]]) - true).abs()
-    err1 = (torch.stack([k1[0, 0], k1[1, 1]]) - true).abs()
+        k1 = run_intrinsics(result.system.pose, config)
+    true = np.array([0.82, 1.02])
+    err0, err1 = np.abs(np.array(k0[:2]) - true), np.abs(np.array(k1[:2]) - true)
     assert (err1 < err0).all() and err1.sum() < 0.8 * err0.sum(), (err0, err1)
 
 
