@@ -46,6 +46,8 @@ VARIANTS_HERE = [
     ("default: batched frames", {}, True),
     ("per-frame calls (the old path)", {"batch_sources": False, "channels_last": False}, True),
     ("batched frames + channels-last (opt-in)", {"channels_last": True}, True),
+    # AdamW's multi-tensor path (torch picks it by default only on CUDA): the same update, fewer kernels.
+    ("batched frames + foreach AdamW", {"foreach": True}, True),
     ("default, lighting off", {}, False),
     ("per-frame calls, lighting off", {"batch_sources": False, "channels_last": False}, False),
 ]
@@ -70,8 +72,13 @@ def _worker(spec: dict) -> None:
     clock = time.process_time if spec["clock"] == "process" else time.perf_counter
     config = quickstart_config(output_dir="unused", lighting=spec["lighting"], warmup_steps=10**6, **CONFIGS[spec["config"]])
     torch.manual_seed(0)
-    system = build_system(config, **spec["options"]).to(device)
+    options = dict(spec["options"])
+    foreach = options.pop("foreach", None)
+    system = build_system(config, **options).to(device)
     main_opt, flow_opt = build_optimizers(system, config)
+    for group in [g for opt in (main_opt, flow_opt) if opt is not None for g in opt.param_groups]:
+        if foreach is not None:
+            group["foreach"] = foreach
     b, h, w = config.batch_size, config.height, config.width
     frames = len(config.frame_ids)
     color = torch.rand(b, frames, 3, h, w, device=device)
@@ -261,7 +268,7 @@ def main(argv: list[str] | None = None) -> None:
         for lighting in (True, False) if args.variants == "all" else (True,):
             plan.append((f"baseline tree {args.baseline_tree.name}" + ("" if lighting else ", lighting off"),
                          args.baseline_tree, dict(common, options={}, lighting=lighting, dtype=args.dtype)))
-    chosen = VARIANTS_HERE if args.variants == "all" else VARIANTS_HERE[:1] if args.variants == "default" else VARIANTS_HERE[:3]
+    chosen = VARIANTS_HERE if args.variants == "all" else VARIANTS_HERE[:1] if args.variants == "default" else VARIANTS_HERE[:4]
     for label, options, lighting in chosen:
         plan.append((label, HERE, dict(common, options=options, lighting=lighting, dtype=args.dtype)))
     if args.compare_dtypes:
