@@ -266,32 +266,43 @@ def markdown(result: dict[str, Any]) -> str:
         cells = [row["variant"], *(_cell(row, m) for m in METRICS), _cell(row, "ate", 4),
                  *(f"{k[n]:.1f}" if n in k else "-" for n in INTRINSICS),
                  f"{row['trainable_params'] / 1e6:.2f}" if row.get("trainable_params") else "0",
-                 _cell(row, "train_ms_per_step", 0), _cell(row, "inference_ms_per_frame", 1)]
+                 _cell(row, "train_ms_per_step", 0),
+                 _cell(row, "inference_ms_per_frame", 1) if row["variant"] != "constant" else "-"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", result["protocol"], "", "## The paper's expectations", ""]
-    lines += [f"- {'holds' if ok else 'does not hold'}: {text}" for text, ok in result["expectations"]]
+    lines += [f"- {status}: {text}" for text, status in result["expectations"]]
     return "\n".join(lines) + "\n"
 
 
-def expectations(rows: dict[str, dict[str, Any]]) -> list[tuple[str, bool]]:
-    """The orderings EndoDAC reports (Tables 1-3), each checked on Abs Rel (lower is better)."""
-    a = {v: r["abs_rel"] for v, r in rows.items()}
+def _ordering(rows: dict[str, dict[str, Any]], better: str, worse: str, text: str) -> tuple[str, str]:
+    """``holds`` / ``does not hold`` on Abs Rel (lower is better); ``within the seed spread`` when both rows
+    have a seed std and their difference is smaller than the larger std (the seeds cannot tell them apart)."""
+    a, b = rows[better], rows[worse]
+    spread = max(a.get("abs_rel_std") or 0.0, b.get("abs_rel_std") or 0.0)
+    if a.get("abs_rel_std") is not None and b.get("abs_rel_std") is not None and abs(a["abs_rel"] - b["abs_rel"]) < spread:
+        return text, "within the seed spread"
+    return text, "holds" if a["abs_rel"] < b["abs_rel"] else "does not hold"
+
+
+def expectations(rows: dict[str, dict[str, Any]]) -> list[tuple[str, str]]:
+    """The orderings EndoDAC reports (Tables 1-3), each checked on Abs Rel: (text, status)."""
     checks = []
-    if "zero_shot" in a and "constant" in a:
-        checks.append(("zero_shot beats the constant floor", a["zero_shot"] < a["constant"]))
+    if "zero_shot" in rows and "constant" in rows:
+        checks.append(_ordering(rows, "zero_shot", "constant", "zero_shot beats the constant floor"))
     for v in TRAINED:
-        if v in a and "zero_shot" in a:
-            checks.append((f"{v} beats zero_shot", a[v] < a["zero_shot"]))
+        if v in rows and "zero_shot" in rows:
+            checks.append(_ordering(rows, v, "zero_shot", f"{v} beats zero_shot"))
     for v in TRAINED:  # not one of the paper's claims: whether the adaptation learned any depth at all
-        if v in a and "constant" in a:
-            checks.append((f"{v} beats the constant floor", a[v] < a["constant"]))
+        if v in rows and "constant" in rows:
+            checks.append(_ordering(rows, v, "constant", f"{v} beats the constant floor"))
     for v in ("lora", "dvlora", "full"):
-        if v in a and "endodac" in a:
-            checks.append((f"endodac beats {v}", a["endodac"] < a[v]))
+        if v in rows and "endodac" in rows:
+            checks.append(_ordering(rows, "endodac", v, f"endodac beats {v}"))
     k = (rows.get("endodac") or {}).get("intrinsics_error_pct")
     if k:
         worst = max(k.values())
-        checks.append((f"endodac's learned intrinsics within 5 % of the truth (worst {worst:.1f} %)", worst < 5.0))
+        checks.append((f"endodac's learned intrinsics within 5 % of the truth (worst {worst:.1f} %)",
+                       "holds" if worst < 5.0 else "does not hold"))
     return checks
 
 

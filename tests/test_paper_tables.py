@@ -13,6 +13,30 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _paper_tables():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("paper_tables", ROOT / "benchmarks" / "paper_tables.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("paper_tables", module)  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_an_ordering_inside_the_seed_spread_is_not_called_a_result():
+    expectations = _paper_tables().expectations
+    rows = {"constant": {"abs_rel": 0.30}, "zero_shot": {"abs_rel": 0.20},
+            "lora": {"abs_rel": 0.269, "abs_rel_std": 0.002}, "endodac": {"abs_rel": 0.268, "abs_rel_std": 0.001},
+            "full": {"abs_rel": 0.25}}
+    status = dict(expectations(rows))
+    assert status["zero_shot beats the constant floor"] == "holds"
+    assert status["endodac beats zero_shot"] == "does not hold"
+    assert status["endodac beats lora"] == "within the seed spread"  # 0.001 apart, std 0.002
+    assert status["endodac beats full"] == "does not hold"  # one seed of full: compared as measured
+    rows["lora"]["abs_rel"] = 0.275
+    assert dict(expectations(rows))["endodac beats lora"] == "holds"
+
+
 @pytest.mark.slow
 def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
     out = tmp_path / "tables"
