@@ -26,13 +26,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional
 
-import dvlora
 import peft
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 from torch import nn
 
+import dvlora
 from endodac_recipe.checkpointing import save_safetensors
 from endodac_recipe.config import TrainConfig
 from endodac_recipe.intrinsics import run_intrinsics

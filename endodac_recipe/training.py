@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
-import dvlora
 import numpy as np
 import torch
 from accelerate import Accelerator
@@ -31,6 +30,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
+import dvlora
 from endodac_recipe.checkpointing import load_checkpoint, remove_stale_temporaries, save_checkpoint, save_safetensors
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data import build_train_dataset, collate_train, ensure_synthetic_dataset

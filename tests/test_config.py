@@ -7,10 +7,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from recipe_fixtures import no_traceback_one_line
 
 from endodac_recipe.config import OptionTypeError, TrainConfig, config_from_arguments
 from endodac_recipe.train import build_parser
+from recipe_fixtures import no_traceback_one_line
 
 
 def _config(*argv: str) -> TrainConfig:

@@ -11,7 +11,6 @@ import pytest
 import tifffile
 import torch
 from PIL import Image
-
 from torch.utils.data import DataLoader
 
 from endodac_recipe.data import (

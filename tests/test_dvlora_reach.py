@@ -13,10 +13,10 @@ import timm
 import torch
 from peft import PeftModel, get_peft_model
 from torch import nn
-from vit_builders import output_tensor, randomize_, tiny_timm_vit
 
 import dvlora
 from dvlora import ConvNeck, DVLoraConfig
+from vit_builders import output_tensor, randomize_, tiny_timm_vit
 
 EVA_PATTERNS = ("*dinov3*", "eva02_*", "*rope*")
 EVA_NAMES = sorted({name for pattern in EVA_PATTERNS for name in timm.list_models(pattern)})

@@ -11,13 +11,6 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from recipe_fixtures import (
-    TINY_SYNTHETIC,
-    constant_floor_by_hand,
-    no_traceback_one_line,
-    tiny_config,
-    tiny_synthetic,
-)
 from safetensors.torch import load_file
 
 from endodac_recipe.checkpointing import load_checkpoint
@@ -29,6 +22,13 @@ from endodac_recipe.training import (
     TrainingDivergedError,
     load_trained_system,
     train,
+)
+from recipe_fixtures import (
+    TINY_SYNTHETIC,
+    constant_floor_by_hand,
+    no_traceback_one_line,
+    tiny_config,
+    tiny_synthetic,
 )
 
 
@@ -318,10 +318,9 @@ def test_stale_temporary_files_are_removed_on_start_and_on_resume(data: Path, tm
 
 
 def test_every_process_draws_new_augmentation_each_epoch(tmp_path: Path) -> None:
-    from recipe_fixtures import TINY_SYNTHETIC
-
     from endodac_recipe.data import ensure_synthetic_dataset
     from endodac_recipe.data.synthetic import SyntheticConfig
+    from recipe_fixtures import TINY_SYNTHETIC
 
     # 2 training sequences of 8 frames: 12 samples, 3 global batches of 4 per epoch; 4 steps reach epoch 1.
     small = ensure_synthetic_dataset(tmp_path / "data", SyntheticConfig(**{**TINY_SYNTHETIC, "num_frames": 32}))

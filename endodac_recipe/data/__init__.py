@@ -47,8 +47,8 @@ from .scared import (
 )
 from .scared_raw import PrepareReport, prepare_scared
 from .synthetic import (
-    SYNTHETIC_DOMAINS,
     SCENE_STYLES,
+    SYNTHETIC_DOMAINS,
     GenerationReport,
     LightConfig,
     RenderedFrame,

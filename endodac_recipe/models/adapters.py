@@ -12,10 +12,10 @@ from __future__ import annotations
 import copy
 from dataclasses import dataclass, fields
 
-import dvlora
 import peft
 from torch import nn
 
+import dvlora
 from endodac_recipe.models.depth_net import DepthNet
 
 #: The EndoDAC decoders, trained in both phases and saved with the adapter (PEFT ``modules_to_save``).
