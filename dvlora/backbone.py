@@ -246,7 +246,8 @@ def require_vit_backbone(model: nn.Module, purpose: str) -> ViTBackbone:
     if found is None:
         raise ValueError(
             f"{purpose} needs a plain ViT token sequence (a timm VisionTransformer or Eva, a facebookresearch DINOv2 "
-            f"model, a transformers Dinov2Model or DINOv3ViTModel), but none was found in {type(model).__name__}. Models without a "
+            "model, a transformers Dinov2Model or DINOv3ViTModel), but none was found in "
+            f"{type(model).__name__}. Models without a "
             "token grid (CNNs, Swin, ...) cannot take ConvNeck blocks: set DVLoraConfig(conv_neck_layers=[]) to turn "
             "ConvNeck off, and name the linear layers to adapt with target_modules=[...]."
         )

@@ -201,7 +201,9 @@ class DVLoraConfig(PeftConfig):
         if isinstance(self.exclude_modules, (list, tuple)):
             self.exclude_modules = set(self.exclude_modules)
         if self.layers_to_transform is not None:
-            indices = [self.layers_to_transform] if isinstance(self.layers_to_transform, int) else self.layers_to_transform
+            indices = (
+                [self.layers_to_transform] if isinstance(self.layers_to_transform, int) else self.layers_to_transform
+            )
             if any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in indices):
                 raise ValueError(
                     f"DVLoraConfig: layers_to_transform must hold block indices >= 0, got {self.layers_to_transform!r}."

@@ -133,7 +133,10 @@ def ensure_image_size_check(patch_embed: nn.Module, patch_size: tuple[int, int])
     timm's and DINOv2's patch embeddings refuse them with a bare ``AssertionError``; this check runs
     first and says what to do.
     """
-    if not any(isinstance(h, functools.partial) and h.func is _check_image_size for h in patch_embed._forward_pre_hooks.values()):
+    if not any(
+        isinstance(h, functools.partial) and h.func is _check_image_size
+        for h in patch_embed._forward_pre_hooks.values()
+    ):
         patch_embed.register_forward_pre_hook(functools.partial(_check_image_size, tuple(patch_size)))
 
 
@@ -287,7 +290,9 @@ class ConvNeckLayer(nn.Module, DVLoraTunerLayer):
             if name == "__base__" or name not in self.dvlora_neck:
                 continue
             rows = torch.tensor([i for i, item in enumerate(adapter_names) if item == name], device=tokens.device)
-            result[rows] = add_neck_residuals(tokens[rows], [self.dvlora_neck[name]], self.grid.hw, self.num_prefix_tokens)
+            result[rows] = add_neck_residuals(
+                tokens[rows], [self.dvlora_neck[name]], self.grid.hw, self.num_prefix_tokens
+            )
         return result
 
     def __repr__(self) -> str:

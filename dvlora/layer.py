@@ -266,7 +266,9 @@ class Linear(nn.Module, DVLoraLayer):
                 "Cannot pass `adapter_names` when there are merged adapters, please call `unmerge_adapter` first."
             )
 
-    def _mixed_batch_forward(self, x: torch.Tensor, *args: Any, adapter_names: list[str], **kwargs: Any) -> torch.Tensor:
+    def _mixed_batch_forward(
+        self, x: torch.Tensor, *args: Any, adapter_names: list[str], **kwargs: Any
+    ) -> torch.Tensor:
         """Each sample ``x[i]`` gets the adapter ``adapter_names[i]`` ("__base__": none), as PEFT's LoRA."""
         result = self.base_layer(x, *args, **kwargs)
         for name in dict.fromkeys(adapter_names):  # first-seen order: deterministic

@@ -41,6 +41,11 @@ def _list_names(names: list[str]) -> str:
     return shown + more
 
 
+def _shown_targets(targets: object) -> str:
+    """``target_modules`` as the error shows it (a set sorted, so the message does not change between runs)."""
+    return str(sorted(targets)) if isinstance(targets, set) else repr(targets)
+
+
 class DVLoraModel(BaseTuner):
     """Creates a DV-LoRA model (EndoDAC's DV-LoRA + ConvNeck) from a pretrained ViT.
 
@@ -66,7 +71,11 @@ class DVLoraModel(BaseTuner):
         """Fill the model-dependent defaults of ``config`` (the tuner's own copy) and return the ViT (if any)."""
         backbone = find_vit_backbone(model)
         if config.layers_to_transform is not None and backbone is not None:
-            indices = [config.layers_to_transform] if isinstance(config.layers_to_transform, int) else config.layers_to_transform
+            indices = (
+                [config.layers_to_transform]
+                if isinstance(config.layers_to_transform, int)
+                else config.layers_to_transform
+            )
             outside = sorted(i for i in indices if i >= backbone.num_blocks)
             if outside:
                 raise ValueError(
@@ -149,7 +158,7 @@ class DVLoraModel(BaseTuner):
                 matched.append((name, base))
         if not matched:
             raise NoMatchingPeftModuleError(
-                f"DV-LoRA: target_modules={sorted(config.target_modules) if isinstance(config.target_modules, set) else config.target_modules!r} "
+                f"DV-LoRA: target_modules={_shown_targets(config.target_modules)} "
                 f"matched no module of {type(model).__name__}. Linear layers found: "
                 f"{_list_names(linears) if linears else 'none'}."
             )
@@ -324,8 +333,8 @@ class DVLoraModel(BaseTuner):
                     merged += module.get_delta_weight(adapter).detach().to(weight.dtype)
                 if not torch.isfinite(merged).all():
                     raise ValueError(
-                        f"NaNs detected in the merged weights of {name}: the adapter(s) {', '.join(pending)} seem to be "
-                        "broken. Nothing was merged; the model is unchanged."
+                        f"NaNs detected in the merged weights of {name}: the adapter(s) {', '.join(pending)} seem "
+                        "to be broken. Nothing was merged; the model is unchanged."
                     )
             elif necks and isinstance(module, ConvNeckLayer):
                 chosen = adapter_names if adapter_names is not None else module.active_adapters
@@ -366,9 +375,7 @@ class DVLoraModel(BaseTuner):
         if isinstance(adapter_names, str) or not all(isinstance(n, str) for n in adapter_names):
             raise TypeError(f"adapter_names must be a list of adapter names, one per sample, got {adapter_names!r}.")
         if self.model.training:  # the wrapped model's mode: PEFT's wrappers start in training mode whatever it is
-            raise ValueError(
-                "Cannot pass `adapter_names` when the model is in training mode; call model.eval() first."
-            )
+            raise ValueError("Cannot pass `adapter_names` when the model is in training mode; call model.eval() first.")
         known: set[str] = set()
         for module in self.model.modules():
             if isinstance(module, DVLoraLayer):

@@ -45,7 +45,8 @@ def register_peft_method(peft_type: Any, config_cls: type, model_cls: type, pref
     if not ours and (existing_config is not None or existing_tuner is not None):
         other = existing_config or existing_tuner
         raise ValueError(
-            f"Cannot register DV-LoRA: PEFT already has a method called {str(getattr(peft_type, 'value', peft_type))!r} "
+            "Cannot register DV-LoRA: PEFT already has a method called "
+            f"{str(getattr(peft_type, 'value', peft_type))!r} "
             f"({other.__module__}.{other.__qualname__})."
         )
     for other_type, other_prefix in PEFT_TYPE_TO_PREFIX_MAPPING.items():

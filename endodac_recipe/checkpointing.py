@@ -55,7 +55,9 @@ def load_checkpoint(path: Path | str) -> dict[str, Any]:
         raise ValueError(f"{path} is not a readable training checkpoint ({error}).") from error
 
 
-def save_safetensors(path: Path | str, tensors: Mapping[str, torch.Tensor], metadata: dict[str, str] | None = None) -> Path:
+def save_safetensors(
+    path: Path | str, tensors: Mapping[str, torch.Tensor], metadata: dict[str, str] | None = None
+) -> Path:
     """Write contiguous CPU copies of ``tensors`` to a safetensors file atomically."""
     data = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
     return _atomic(Path(path), lambda tmp: save_file(data, tmp, metadata=metadata))

@@ -35,44 +35,89 @@ class TrainConfig:
 
     output_dir: str = field(default="", metadata={"help": "Run directory (default: runs/endodac-<time>)."})
     data: DataKind = field(default="scared", metadata={"help": "Training data: synthetic, scared, video, folder."})
-    data_path: str = field(default="", metadata={"help": "Data root / video / frame folder (synthetic: generated if missing)."})
+    data_path: str = field(
+        default="", metadata={"help": "Data root / video / frame folder (synthetic: generated if missing)."}
+    )
     split: str = field(default="train", metadata={"help": "Split file name (synthetic/scared)."})
-    eval_data: str = field(default="", metadata={"help": "Data to evaluate on after training (default: same as --data)."})
+    eval_data: str = field(
+        default="", metadata={"help": "Data to evaluate on after training (default: same as --data)."}
+    )
     eval_data_path: str = field(default="", metadata={"help": "Path of --eval-data (default: --data-path)."})
-    synthetic_frames: int = field(default=0, metadata={"help": "Total synthetic frames when generated (0: the generator default)."})
+    synthetic_frames: int = field(
+        default=0, metadata={"help": "Total synthetic frames when generated (0: the generator default)."}
+    )
     backbone: Literal["vits", "vitb", "vitl"] = field(default="vitb", metadata={"help": "DINOv2 ViT size."})
-    version: Literal["v1", "v2"] = field(default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."})
-    weights: str = field(default="", metadata={"help": "Local Depth Anything file/folder (.pth, safetensors, HF folder); empty: random init."})
-    pose_weights: str = field(default="", metadata={"help": "Local ImageNet ResNet-18 state dict for the pose and lighting encoders."})
+    version: Literal["v1", "v2"] = field(
+        default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."}
+    )
+    weights: str = field(
+        default="",
+        metadata={"help": "Local Depth Anything file/folder (.pth, safetensors, HF folder); empty: random init."},
+    )
+    pose_weights: str = field(
+        default="", metadata={"help": "Local ImageNet ResNet-18 state dict for the pose and lighting encoders."}
+    )
     height: int = field(default=256, metadata={"help": "Input height (multiple of 32)."})
     width: int = field(default=320, metadata={"help": "Input width (multiple of 32)."})
-    vit_height: int = field(default=0, metadata={"help": "ViT input height, multiple of 14 (0: 7/8 of --height, 224 for 256)."})
-    vit_width: int = field(default=0, metadata={"help": "ViT input width, multiple of 14 (0: 7/8 of --width, 280 for 320)."})
+    vit_height: int = field(
+        default=0, metadata={"help": "ViT input height, multiple of 14 (0: 7/8 of --height, 224 for 256)."}
+    )
+    vit_width: int = field(
+        default=0, metadata={"help": "ViT input width, multiple of 14 (0: 7/8 of --width, 280 for 320)."}
+    )
     epochs: int = field(default=20, metadata={"help": "Epochs (the paper: 20)."})
     max_steps: int = field(default=0, metadata={"help": "Stop after this many optimiser steps (0: run all epochs)."})
     batch_size: int = field(default=8, metadata={"help": "Global batch size (split across processes)."})
     num_workers: int = field(default=2, metadata={"help": "DataLoader workers per process."})
-    lr: float = field(default=1e-4, metadata={"help": "AdamW learning rate of DepthNet + Pose-Intrinsics + appearance flow."})
+    lr: float = field(
+        default=1e-4, metadata={"help": "AdamW learning rate of DepthNet + Pose-Intrinsics + appearance flow."}
+    )
     flow_lr: float = field(default=1e-4, metadata={"help": "AdamW learning rate of the optical-flow network."})
     weight_decay: float = field(default=0.01, metadata={"help": "AdamW weight decay."})
-    lr_step_epochs: int = field(default=10, metadata={"help": "Step decay: multiply the learning rates by --lr-gamma every N epochs."})
+    lr_step_epochs: int = field(
+        default=10, metadata={"help": "Step decay: multiply the learning rates by --lr-gamma every N epochs."}
+    )
     lr_gamma: float = field(default=0.1, metadata={"help": "Step decay factor."})
-    warmup_steps: int = field(default=5000, metadata={"help": "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000)."})
+    warmup_steps: int = field(
+        default=5000, metadata={"help": "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000)."}
+    )
     rank: int = field(default=4, metadata={"help": "DV-LoRA / LoRA rank."})
     conv_neck: bool = field(default=True, metadata={"help": "ConvNeck blocks after blocks 3, 6, 9, 12 (on/off)."})
-    intrinsics: Literal["learn", "given"] = field(default="learn", metadata={"help": "Learn K with the intrinsics head, or use the data's K."})
-    camera_intrinsics: Optional[list[float]] = field(default=None, metadata={"help": "Normalised fx fy cx cy for video/folder data."})
-    lighting: bool = field(default=True, metadata={"help": "AF-SfMLearner optical-flow + appearance-flow modules (on/off)."})
-    adapter: Literal["dvlora", "lora", "full"] = field(default="dvlora", metadata={"help": "dvlora, lora (u, v fixed at 1), or full fine-tuning."})
+    intrinsics: Literal["learn", "given"] = field(
+        default="learn", metadata={"help": "Learn K with the intrinsics head, or use the data's K."}
+    )
+    camera_intrinsics: Optional[list[float]] = field(
+        default=None, metadata={"help": "Normalised fx fy cx cy for video/folder data."}
+    )
+    lighting: bool = field(
+        default=True, metadata={"help": "AF-SfMLearner optical-flow + appearance-flow modules (on/off)."}
+    )
+    adapter: Literal["dvlora", "lora", "full"] = field(
+        default="dvlora", metadata={"help": "dvlora, lora (u, v fixed at 1), or full fine-tuning."}
+    )
     disparity_smoothness: float = field(default=1e-3, metadata={"help": "Edge-aware smoothness weight (EndoDAC 1e-3)."})
-    min_depth: float = field(default=0.1, metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."})
-    max_depth: float = field(default=150.0, metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."})
-    frame_ids: list[int] = field(default_factory=lambda: [0, -1, 1], metadata={"help": "Target first, then neighbours."})
+    min_depth: float = field(
+        default=0.1,
+        metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."},
+    )
+    max_depth: float = field(
+        default=150.0,
+        metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."},
+    )
+    frame_ids: list[int] = field(
+        default_factory=lambda: [0, -1, 1], metadata={"help": "Target first, then neighbours."}
+    )
     seed: int = field(default=314, metadata={"help": "Random seed (the reference's 314)."})
-    mixed_precision: Literal["no", "bf16", "fp16"] = field(default="no", metadata={"help": "accelerate mixed precision."})
-    checkpoint_every: int = field(default=500, metadata={"help": "Write a checkpoint every N steps (and at every epoch end)."})
+    mixed_precision: Literal["no", "bf16", "fp16"] = field(
+        default="no", metadata={"help": "accelerate mixed precision."}
+    )
+    checkpoint_every: int = field(
+        default=500, metadata={"help": "Write a checkpoint every N steps (and at every epoch end)."}
+    )
     log_every: int = field(default=50, metadata={"help": "TensorBoard scalars every N steps (images every 4N)."})
-    skip_bad: bool = field(default=False, metadata={"help": "Skip unreadable samples with a warning instead of stopping."})
+    skip_bad: bool = field(
+        default=False, metadata={"help": "Skip unreadable samples with a warning instead of stopping."}
+    )
     evaluate: bool = field(default=True, metadata={"help": "Evaluate after training (on/off)."})
     export: bool = field(default=True, metadata={"help": "Export the adapter after training (on/off)."})
     resume: bool = field(default=False, metadata={"help": "Continue the run in --output-dir from its last checkpoint."})
@@ -149,8 +194,18 @@ class TrainConfig:
 
 #: Integer options and their smallest allowed value.
 _COUNTS: dict[str, int] = {
-    "batch_size": 1, "epochs": 1, "lr_step_epochs": 1, "checkpoint_every": 1, "log_every": 1, "rank": 1,
-    "max_steps": 0, "warmup_steps": 0, "num_workers": 0, "synthetic_frames": 0, "vit_height": 0, "vit_width": 0,
+    "batch_size": 1,
+    "epochs": 1,
+    "lr_step_epochs": 1,
+    "checkpoint_every": 1,
+    "log_every": 1,
+    "rank": 1,
+    "max_steps": 0,
+    "warmup_steps": 0,
+    "num_workers": 0,
+    "synthetic_frames": 0,
+    "vit_height": 0,
+    "vit_width": 0,
 }
 _ON, _OFF = ("on", "true", "yes"), ("off", "false", "no")
 
@@ -272,7 +327,9 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
         elif f.name in ("frame_ids",):
             parser.add_argument(_flag(f.name), type=int, nargs="+", default=None, help=help_text)
         elif f.name == "camera_intrinsics":
-            parser.add_argument(_flag(f.name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text)
+            parser.add_argument(
+                _flag(f.name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text
+            )
         elif kind is int:
             parser.add_argument(_flag(f.name), type=int, default=None, help=help_text)
         elif kind is float:

@@ -160,7 +160,9 @@ def export_onnx(
     onnx = require("onnx")
     require_extra()
     if isinstance(net, peft.PeftModel) or not isinstance(net, DepthNet):
-        raise TypeError(f"export_onnx takes a merged DepthNet (call merge_and_unload() first), got {type(net).__name__}.")
+        raise TypeError(
+            f"export_onnx takes a merged DepthNet (call merge_and_unload() first), got {type(net).__name__}."
+        )
     if any(p.dtype != torch.float32 or p.device.type != "cpu" for p in net.parameters()):
         raise ValueError("export_onnx needs a float32 CPU DepthNet: pass net.float().cpu().")
     h, w = (int(v) for v in input_size)
@@ -193,7 +195,9 @@ def export_onnx(
             "input_size": json.dumps([h, w]),
             "min_depth": repr(float(min_depth)),
             "max_depth": repr(float(max_depth)),
-            "outputs": "disparity: scale-0 sigmoid in (0, 1); depth: 1/(1/max_depth + (1/min_depth - 1/max_depth) * disparity)",
+            "outputs": (
+                "disparity: scale-0 sigmoid in (0, 1); depth: 1/(1/max_depth + (1/min_depth - 1/max_depth) * disparity)"
+            ),
             **(metadata or {}),
         }
         for key, value in props.items():
@@ -261,7 +265,9 @@ class OnnxDepthNet(nn.Module):
 
     def run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(B, 3, H, W) float32 [0, 1] -> (disparity, depth), each (B, 1, H, W) float32."""
-        disparity, depth = self.session.run(list(OUTPUT_NAMES), {INPUT_NAME: np.ascontiguousarray(images, dtype=np.float32)})
+        disparity, depth = self.session.run(
+            list(OUTPUT_NAMES), {INPUT_NAME: np.ascontiguousarray(images, dtype=np.float32)}
+        )
         return disparity, depth
 
     def forward(self, images: torch.Tensor, mode: str = "multiscale", scales: Sequence[int] = (0,)) -> MultiScaleOutput:
@@ -272,14 +278,16 @@ class OnnxDepthNet(nn.Module):
             )
         if images.ndim != 4 or tuple(images.shape[1:]) != (3, *self.input_size):
             raise ValueError(
-                f"{self.path} takes (B, 3, {self.input_size[0]}, {self.input_size[1]}) frames, got {tuple(images.shape)}; "
-                "resize frames to the export's input size."
+                f"{self.path} takes (B, 3, {self.input_size[0]}, {self.input_size[1]}) frames, got "
+                f"{tuple(images.shape)}; resize frames to the export's input size."
             )
         disparity, _ = self.run(images.detach().float().cpu().numpy())
         return MultiScaleOutput(disparities=[torch.from_numpy(disparity)], scales=(0,))
 
 
-def load_onnx_model(path: Path | str, adapter: str | None = None, providers: Sequence[str] | None = None) -> LoadedModel:
+def load_onnx_model(
+    path: Path | str, adapter: str | None = None, providers: Sequence[str] | None = None
+) -> LoadedModel:
     """A :class:`LoadedModel` whose DepthNet is the export's ONNX file of ``adapter`` (default: the first).
 
     Raises:
@@ -344,7 +352,8 @@ def onnx_card_section(entries: dict[str, dict[str, Any]]) -> list[str]:
         "disparity, depth = session.run(None, {'images': frames})  # frames: float32 (B, 3, H, W) in [0, 1]",
         "```",
         "",
-        f"or `python -m endodac_recipe.infer --model DIR --runtime onnx ...` (needs `pip install 'dvlora[{DEPLOY_EXTRA}]'`).",
+        "or `python -m endodac_recipe.infer --model DIR --runtime onnx ...` "
+        f"(needs `pip install 'dvlora[{DEPLOY_EXTRA}]'`).",
         "",
     ]
     return lines

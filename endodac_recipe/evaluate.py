@@ -16,11 +16,17 @@ from typing import Optional, Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m endodac_recipe.evaluate", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m endodac_recipe.evaluate",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--run", required=True, help="Training run directory, or an export folder.")
-    parser.add_argument("--data", choices=["synthetic", "scared", "hamlyn", "c3vd"],
-                        help="Evaluation data (default: the run's training data).")
+    parser.add_argument(
+        "--data",
+        choices=["synthetic", "scared", "hamlyn", "c3vd"],
+        help="Evaluation data (default: the run's training data).",
+    )
     parser.add_argument("--data-path", help="Root of the evaluation data (default: the run's).")
     parser.add_argument("--split", default="test", help="Split for synthetic / scared (default: test).")
     parser.add_argument("--adapter", help="Adapter of an export to evaluate (default: its first).")
@@ -66,9 +72,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             if path is None:
                 raise ValueError(f"--data {kind}: pass --data-path.")
         notes = (RANDOM_WEIGHTS_NOTE,) if _started_from_random_weights(run) else ()
-        report = evaluate_model(model, kind, Path(path), Path(args.output or run), split=args.split,
-                                batch_size=args.batch_size, label=run.name, meta={"model": str(run), "adapter": model.adapter},
-                                notes=notes)
+        report = evaluate_model(
+            model,
+            kind,
+            Path(path),
+            Path(args.output or run),
+            split=args.split,
+            batch_size=args.batch_size,
+            label=run.name,
+            meta={"model": str(run), "adapter": model.adapter},
+            notes=notes,
+        )
     except (ExportError, ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -104,7 +104,9 @@ def evaluate_pose(
     label = {"sequence1": "Seq.1", "sequence2": "Seq.2"}.get(sequence, sequence)
     result = evaluate_pose_sequence(np.concatenate(gts), np.concatenate(preds), name=label)
     known = getattr(dataset, "normalized_K", None)
-    known_k = None if known is None else np.array([known[0, 0], known[1, 1], known[0, 2], known[1, 2]], dtype=np.float64)
+    known_k = (
+        None if known is None else np.array([known[0, 0], known[1, 1], known[0, 2], known[1, 2]], dtype=np.float64)
+    )
     return result, np.concatenate(ks), known_k
 
 
@@ -133,7 +135,9 @@ def evaluate_model(
     """
     path = Path(path)
     if kind not in DEPTH_EVAL_DATA:
-        raise ValueError(f"cannot evaluate on {kind!r}: choose one of {', '.join(DEPTH_EVAL_DATA)} (they have ground truth).")
+        raise ValueError(
+            f"cannot evaluate on {kind!r}: choose one of {', '.join(DEPTH_EVAL_DATA)} (they have ground truth)."
+        )
     if not path.exists():
         raise FileNotFoundError(f"evaluation data {path} does not exist.")
     depth = evaluate_depth(model, kind, path, split=split, batch_size=batch_size, quiet=quiet)
@@ -158,4 +162,6 @@ def evaluate_model(
     out.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out / "metrics.json", out / "metrics.md"
     write_report(json_path, md_path, results)
-    return EvaluationReport(results=results, json_path=json_path, markdown_path=md_path, markdown=format_markdown(results))
+    return EvaluationReport(
+        results=results, json_path=json_path, markdown_path=md_path, markdown=format_markdown(results)
+    )

@@ -20,16 +20,27 @@ from typing import Optional, Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m endodac_recipe.export", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m endodac_recipe.export",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--run", required=True, help="Training run directory (holds config.yaml and checkpoints/).")
     parser.add_argument("--output", required=True, help="Export folder (created; may already hold other adapters).")
-    parser.add_argument("--adapter-name", default="default", help="Name of this adapter in the export (default: default).")
+    parser.add_argument(
+        "--adapter-name", default="default", help="Name of this adapter in the export (default: default)."
+    )
     parser.add_argument("--merge", action="store_true", help="Also write merged/<name>.safetensors, adapters merged.")
-    parser.add_argument("--onnx", action="store_true",
-                        help="Also write onnx/<name>/depth_net.onnx, the merged DepthNet (implies --merge; needs dvlora[deploy]).")
-    parser.add_argument("--include-base", action="store_true",
-                        help="Copy the Depth Anything base weights into the export (default: refer to the file).")
+    parser.add_argument(
+        "--onnx",
+        action="store_true",
+        help="Also write onnx/<name>/depth_net.onnx, the merged DepthNet (implies --merge; needs dvlora[deploy]).",
+    )
+    parser.add_argument(
+        "--include-base",
+        action="store_true",
+        help="Copy the Depth Anything base weights into the export (default: refer to the file).",
+    )
     return parser
 
 
@@ -45,10 +56,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         md = run / "metrics.md"
         if md.is_file():
             metrics["markdown"] = md.read_text()
-    command = "python -m endodac_recipe.export " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    command = "python -m endodac_recipe.export " + " ".join(
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
+    )
     try:
-        out = export_run(run, args.output, adapter_name=args.adapter_name, merge=args.merge,
-                         include_base=args.include_base, metrics=metrics, command=command, onnx=args.onnx)
+        out = export_run(
+            run,
+            args.output,
+            adapter_name=args.adapter_name,
+            merge=args.merge,
+            include_base=args.include_base,
+            metrics=metrics,
+            command=command,
+            onnx=args.onnx,
+        )
     except (ExportError, FileNotFoundError, ValueError, MissingExtraError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

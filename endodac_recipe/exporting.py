@@ -149,7 +149,8 @@ def _strict_load(module: nn.Module, state: dict[str, torch.Tensor], where: Path,
     if missing or unexpected or shapes:
         raise ExportError(
             f"{where} does not fit the {what} in {EXPORT_JSON}: {len(missing)} missing keys (e.g. {missing[:3]}), "
-            f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(shapes)} with other shapes (e.g. {shapes[:2]}). "
+            f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(shapes)} with other shapes "
+            f"(e.g. {shapes[:2]}). "
             "Was it exported from another architecture?"
         )
     module.load_state_dict(state, strict=True)
@@ -318,7 +319,12 @@ def _export_base(run, config: TrainConfig, out: Path, include_base: bool, digest
         if not target.exists():
             net = load_depth_anything(weights, version=config.version, vit_size=(config.vit_height, config.vit_width))
             save_safetensors(target, net.state_dict())
-        return {"file": "base/depth_net.safetensors", "sha256": digest, "weights": str(weights), "version": config.version}
+        return {
+            "file": "base/depth_net.safetensors",
+            "sha256": digest,
+            "weights": str(weights),
+            "version": config.version,
+        }
     return {"file": None, "sha256": digest, "weights": str(weights.resolve()), "version": config.version}
 
 
@@ -341,8 +347,11 @@ def _merged_depth_net(depth: nn.Module) -> DepthNet:
     return depth
 
 
-def model_card(info: dict[str, Any], config: TrainConfig, metrics: Optional[dict[str, Any]], command: Optional[str]) -> str:
+def model_card(
+    info: dict[str, Any], config: TrainConfig, metrics: Optional[dict[str, Any]], command: Optional[str]
+) -> str:
     """The export's README.md: what it is, how it was trained, its metrics, how to reproduce and load it."""
+    net, first_run = info["depth_net"], Path(info["adapters"][next(iter(info["adapters"]))]["run"])
     lines = [
         "# EndoDAC DepthNet export",
         "",
@@ -351,10 +360,11 @@ def model_card(info: dict[str, Any], config: TrainConfig, metrics: Optional[dict
         "",
         "## Model",
         "",
-        f"- DepthNet: DINOv2 {info['depth_net'].get('encoder_name') or 'custom'} / Depth Anything {info['depth_net']['version']}, "
-        f"ViT input {info['depth_net']['vit_size']}, taps {info['depth_net']['layer_indices']}",
+        f"- DepthNet: DINOv2 {net.get('encoder_name') or 'custom'} / Depth Anything {net['version']}, "
+        f"ViT input {net['vit_size']}, taps {net['layer_indices']}",
         f"- base weights: {info['base'].get('file') or info['base'].get('weights')}",
-        f"- input size (H, W): {info['input_size']}; disparity range: depth {info['min_depth']}-{info['max_depth']} (model units)",
+        f"- input size (H, W): {info['input_size']}; disparity range: depth {info['min_depth']}-{info['max_depth']} "
+        "(model units)",
         "",
         "## Adapters",
         "",
@@ -362,7 +372,8 @@ def model_card(info: dict[str, Any], config: TrainConfig, metrics: Optional[dict
     for name, entry in info["adapters"].items():
         lines.append(
             f"- `{name}`: {entry['kind']}, trained {entry['step']} steps on {entry['data']} "
-            f"(lighting {'on' if entry['lighting'] else 'off'}, intrinsics {entry['intrinsics_mode']}); run `{entry['run']}`"
+            f"(lighting {'on' if entry['lighting'] else 'off'}, intrinsics {entry['intrinsics_mode']}); "
+            f"run `{entry['run']}`"
         )
     lines += ["", "## Training configuration", "", "```yaml"]
     import yaml
@@ -374,7 +385,7 @@ def model_card(info: dict[str, Any], config: TrainConfig, metrics: Optional[dict
         "## Reproduce",
         "",
         "```bash",
-        command or f"python -m endodac_recipe.train --config {Path(info['adapters'][next(iter(info['adapters']))]['run']) / 'config.yaml'}",
+        command or f"python -m endodac_recipe.train --config {first_run / 'config.yaml'}",
         "```",
         "",
         "## Load",
@@ -411,7 +422,9 @@ def _load_base(folder: Path, info: dict[str, Any]) -> DepthNet:
         raise ExportError(f"{weights} is not the Depth Anything weights the adapters were trained on (sha256 differs).")
     desc = info["depth_net"]
     return load_depth_anything(
-        weights, version=base.get("version", desc["version"]), vit_size=tuple(desc["vit_size"]) if desc["vit_size"] else None
+        weights,
+        version=base.get("version", desc["version"]),
+        vit_size=tuple(desc["vit_size"]) if desc["vit_size"] else None,
     )
 
 
@@ -456,6 +469,7 @@ def load_export(folder: Path | str, adapter: Optional[str] = None, merged: bool 
                 depth.load_adapter(str(path), adapter_name=name)
         if isinstance(depth, peft.PeftModel):
             depth.set_adapter(adapter)
+
     def heads(name: str, depth_model: nn.Module) -> LoadedModel:
         item = info["adapters"][name]
         return LoadedModel(

@@ -98,7 +98,9 @@ def _load_depth_split(root: Path, split: str, height: int, width: int, progress:
         sample = dataset[i]
         depth = sample.depth_gt
         if tuple(depth.shape) != (height, width):
-            raise ValueError(f"{root}: ground truth of {sample.name} is {tuple(depth.shape)}, expected {(height, width)}")
+            raise ValueError(
+                f"{root}: ground truth of {sample.name} is {tuple(depth.shape)}, expected {(height, width)}"
+            )
         images.append(sample.image)
         depths.append(depth)
     return torch.stack(images), torch.stack(depths)
@@ -156,8 +158,15 @@ def _train_loop(
         done = step + 1
         if done % config.checkpoint_every == 0 or done == total:
             state = {n: m.state_dict() for n, m in modules.items()}
-            save_checkpoint(state_path, {**state, "optimizer": optimizer.state_dict(), "step": done,
-                                         "options": json.dumps(options, sort_keys=True)})
+            save_checkpoint(
+                state_path,
+                {
+                    **state,
+                    "optimizer": optimizer.state_dict(),
+                    "step": done,
+                    "options": json.dumps(options, sort_keys=True),
+                },
+            )
 
 
 # --------------------------------------------------------------------------- the two stages
@@ -185,7 +194,12 @@ def train_depth_foundation(config: FoundationConfig, source: Path, state_dir: Pa
 def _pose_split(folder: Path, source_config: SyntheticConfig) -> Path:
     """A pose-pair split file over the source *training* sequences (line k: frame k -> k + 1), kept
     beside the training state rather than in the (possibly shared) data folder."""
-    lines = [(folder, i) for folder, role, length in sequence_layout(source_config) if role == "train" for i in range(1, length)]
+    lines = [
+        (folder, i)
+        for folder, role, length in sequence_layout(source_config)
+        if role == "train"
+        for i in range(1, length)
+    ]
     return write_split_file(folder / "pose_pairs.txt", lines)
 
 
@@ -204,9 +218,13 @@ def train_pose_encoder(config: FoundationConfig, source: Path, state_dir: Path, 
     Only the encoder is kept (the stand-in for ImageNet features); the decoders of a real run start
     afresh. Targets are normalised by their root mean squares, so the loss does not depend on units.
     """
-    dataset = ScaredPosePairDataset(source, height=config.height, width=config.width,
-                                    sequence=str(_pose_split(state_dir, config.source_config())),
-                                    intrinsics_from_frame_data=True)
+    dataset = ScaredPosePairDataset(
+        source,
+        height=config.height,
+        width=config.width,
+        sequence=str(_pose_split(state_dir, config.source_config())),
+        intrinsics_from_frame_data=True,
+    )
     samples = [dataset[i] for i in range(len(dataset))]
     sources = torch.stack([s.source for s in samples])
     targets = torch.stack([s.target for s in samples])
@@ -214,8 +232,13 @@ def train_pose_encoder(config: FoundationConfig, source: Path, state_dir: Path, 
     rotation, translation = _rotation_vectors(poses[:, :3, :3]), poses[:, :3, 3]
     # Each group divided by its root mean square (not per component: a nearly constant component, e.g. the
     # forward speed, would be blown up), so rotation (radians) and translation (mm) weigh alike.
-    motion = torch.cat([rotation / rotation.square().mean().sqrt().clamp(min=1e-12),
-                        translation / translation.square().mean().sqrt().clamp(min=1e-12)], dim=1).float()
+    motion = torch.cat(
+        [
+            rotation / rotation.square().mean().sqrt().clamp(min=1e-12),
+            translation / translation.square().mean().sqrt().clamp(min=1e-12),
+        ],
+        dim=1,
+    ).float()
     torch.manual_seed(config.seed + 1)
     net = PoseIntrinsicsNet()
 
@@ -225,7 +248,9 @@ def train_pose_encoder(config: FoundationConfig, source: Path, state_dir: Path, 
         predicted = torch.cat([out.axisangle[:, 0], out.translation[:, 0]], dim=1) / POSE_SCALE
         return F.smooth_l1_loss(predicted, motion[idx])
 
-    _train_loop("pose", config.pose_steps, config, config.pose_lr, state_dir / "pose.pt", {"net": net}, loss_at, progress)
+    _train_loop(
+        "pose", config.pose_steps, config, config.pose_lr, state_dir / "pose.pt", {"net": net}, loss_at, progress
+    )
     return net.encoder.eval()
 
 
@@ -240,8 +265,9 @@ class ZeroShotSummaries:
 
 
 @torch.no_grad()
-def zero_shot_summaries(net: DepthNet, root: Path, height: int, width: int, split: str = "test",
-                        batch_size: int = 8) -> ZeroShotSummaries:
+def zero_shot_summaries(
+    net: DepthNet, root: Path, height: int, width: int, split: str = "test", batch_size: int = 8
+) -> ZeroShotSummaries:
     """Zero-shot depth metrics on ``split`` of a synthetic data set, under both protocols, and the floor.
 
     The head's output is an affine-invariant disparity, so its own protocol aligns scale and shift in
@@ -282,7 +308,9 @@ def source_metrics(summaries: ZeroShotSummaries) -> dict[str, Any]:
         "source_zero_shot_median_scaled": _metrics(summaries.median_scaled),
         "source_floor": _metrics(summaries.floor),
         "protocol": "zero-shot: scale and shift aligned in disparity (least squares), then "
-        + summaries.aligned.protocol.describe() + "; median-scaled and floor: " + summaries.floor.protocol.describe(),
+        + summaries.aligned.protocol.describe()
+        + "; median-scaled and floor: "
+        + summaries.floor.protocol.describe(),
     }
 
 
@@ -305,14 +333,25 @@ def read_foundation(root: Path | str) -> Optional[Foundation]:
             f"{root} holds a foundation trained on another source domain (the synthetic generator changed since); "
             "delete it or choose another --output."
         )
-    return Foundation(root=root, weights=root / data["weights"], pose_weights=root / data["pose_weights"],
-                      source_data=root / data["source_data"], config=config,
-                      source_zero_shot=data["source_zero_shot"], source_floor=data["source_floor"],
-                      seconds=float(data["seconds"]))
+    return Foundation(
+        root=root,
+        weights=root / data["weights"],
+        pose_weights=root / data["pose_weights"],
+        source_data=root / data["source_data"],
+        config=config,
+        source_zero_shot=data["source_zero_shot"],
+        source_floor=data["source_floor"],
+        seconds=float(data["seconds"]),
+    )
 
 
-def build_foundation(root: Path | str, config: FoundationConfig | None = None, *, progress: bool = True,
-                     source_data: Path | str | None = None) -> Foundation:
+def build_foundation(
+    root: Path | str,
+    config: FoundationConfig | None = None,
+    *,
+    progress: bool = True,
+    source_data: Path | str | None = None,
+) -> Foundation:
     """Build (or reuse, or resume) the foundation in ``root``; see the module docstring.
 
     Raises:
@@ -332,7 +371,9 @@ def build_foundation(root: Path | str, config: FoundationConfig | None = None, *
     source = ensure_synthetic_dataset(Path(source_data) if source_data else root / "source", config.source_config())
     state_dir = root / "state"
     net = train_depth_foundation(config, source, state_dir, progress)
-    weights = save_checkpoint(root / depth_anything_file_name(config.encoder, config.version), depth_anything_state_dict(net))
+    weights = save_checkpoint(
+        root / depth_anything_file_name(config.encoder, config.version), depth_anything_state_dict(net)
+    )
     pose_weights = root / POSE_WEIGHTS_NAME
     encoder = train_pose_encoder(config, source, state_dir, progress)
     save_safetensors(pose_weights, encoder.state_dict())

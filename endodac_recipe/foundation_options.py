@@ -27,7 +27,9 @@ class FoundationConfig:
     """What a foundation is trained from; the same options (seed included) give the same files."""
 
     encoder: Literal["vits", "vitb", "vitl"] = field(default="vits", metadata={"help": "DINOv2 ViT size."})
-    version: Literal["v1", "v2"] = field(default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."})
+    version: Literal["v1", "v2"] = field(
+        default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."}
+    )
     height: int = field(default=128, metadata={"help": "Source frame height (the ViT runs at 7/8 of it)."})
     width: int = field(default=160, metadata={"help": "Source frame width (the ViT runs at 7/8 of it)."})
     frames: int = field(default=600, metadata={"help": "Source-domain frames rendered (all sequences)."})
@@ -43,7 +45,9 @@ class FoundationConfig:
     def __post_init__(self) -> None:
         for name in ("height", "width"):
             if getattr(self, name) <= 0 or getattr(self, name) % 32:
-                raise ValueError(f"FoundationConfig.{name} must be a positive multiple of 32, got {getattr(self, name)}.")
+                raise ValueError(
+                    f"FoundationConfig.{name} must be a positive multiple of 32, got {getattr(self, name)}."
+                )
         for name in ("frames", "steps", "pose_steps", "batch_size", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"FoundationConfig.{name} must be positive, got {getattr(self, name)}.")
@@ -61,7 +65,9 @@ class FoundationConfig:
         """The source domain rendered at this size, with ground truth for every frame (it is supervised)."""
         from endodac_recipe.data import synthetic_domain  # torch-free until a foundation is built
 
-        config = synthetic_domain("source", num_frames=self.frames, width=self.width, height=self.height, seed=self.seed)
+        config = synthetic_domain(
+            "source", num_frames=self.frames, width=self.width, height=self.height, seed=self.seed
+        )
         return dataclasses.replace(config, scene_points="all")
 
     def to_dict(self) -> dict[str, Any]:

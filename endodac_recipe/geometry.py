@@ -1,7 +1,8 @@
 """Camera geometry for self-supervised depth: back-projection, projection, poses and warping.
 
 Pure functions, no state: every function checks the shapes of its inputs at entry and names
-the offending argument. The conventions are the EndoDAC ones (BeileiCui/EndoDAC ``utils/layers.py``, ``trainer_end_to_end.py``):
+the offending argument. The conventions are the EndoDAC ones (BeileiCui/EndoDAC ``utils/layers.py``,
+``trainer_end_to_end.py``):
 
 - Pixel ``(u, v)`` = (column, row) in pixels of the image the depth belongs to, with the centre
   of the top-left pixel at (0, 0).
@@ -118,14 +119,11 @@ def _check_same(name_a: str, size_a: int, name_b: str, size_b: int, what: str) -
 def _check_image_size(height: int, width: int) -> None:
     if height < 2 or width < 2:
         raise ValueError(
-            f"height and width must be at least 2 pixels (the grid is normalised by W-1, H-1), "
-            f"got {height}x{width}"
+            f"height and width must be at least 2 pixels (the grid is normalised by W-1, H-1), got {height}x{width}"
         )
 
 
-def disp_to_depth(
-    disp: Tensor, min_depth: float = 0.1, max_depth: float = 150.0
-) -> tuple[Tensor, Tensor]:
+def disp_to_depth(disp: Tensor, min_depth: float = 0.1, max_depth: float = 150.0) -> tuple[Tensor, Tensor]:
     """Map a sigmoid disparity to a bounded inverse depth and depth (monodepth2 parameterisation).
 
     ``scaled_disp = 1/max_depth + (1/min_depth - 1/max_depth) * disp`` and
@@ -142,9 +140,7 @@ def disp_to_depth(
     if not isinstance(disp, Tensor):
         raise TypeError(f"disp must be a torch.Tensor, got {type(disp).__name__}")
     if not 0 < min_depth < max_depth:
-        raise ValueError(
-            f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}"
-        )
+        raise ValueError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
     min_disp = 1.0 / max_depth
     max_disp = 1.0 / min_depth
     scaled_disp = min_disp + (max_disp - min_disp) * disp
@@ -204,9 +200,7 @@ def _normalise_pixels(pixels: Tensor, height: int, width: int) -> Tensor:
 
 
 @full_precision
-def project(
-    points: Tensor, K: Tensor, T: Tensor, height: int, width: int, eps: float = _EPS
-) -> Tensor:
+def project(points: Tensor, K: Tensor, T: Tensor, height: int, width: int, eps: float = _EPS) -> Tensor:
     """Project 3-D points into the camera ``K T`` and normalise for ``grid_sample``.
 
     ``p' ~ K T X``; ``u' = x/(z + eps)``, ``v' = y/(z + eps)``, then
@@ -295,9 +289,7 @@ def translation_matrix(translation: Tensor) -> Tensor:
 
 
 @full_precision
-def transformation_from_parameters(
-    axisangle: Tensor, translation: Tensor, invert: bool = False
-) -> Tensor:
+def transformation_from_parameters(axisangle: Tensor, translation: Tensor, invert: bool = False) -> Tensor:
     """Pose network output -> 4x4 transform ``M = T(t) R(w)`` (rotate, then translate).
 
     With ``invert=True`` returns the inverse, ``R^T T(-t)``. EndoDAC never inverts (``trainer_end_to_end.py``):
@@ -435,7 +427,11 @@ def flow_warp(image: Tensor, flow: Tensor) -> Tensor:
         (B, C, H, W) ``out(p) = image(p + flow(p))``.
     """
     _, h, w = _check_image_and_map(
-        image, "image", flow, "flow", 2,
+        image,
+        "image",
+        flow,
+        "flow",
+        2,
         "upsample the flow to the image resolution first (its values are already full-resolution pixels)",
     )
     _check_image_size(h, w)

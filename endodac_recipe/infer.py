@@ -14,21 +14,31 @@ from typing import Optional, Sequence
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m endodac_recipe.infer", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m endodac_recipe.infer", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--model", required=True, help="An export folder (or a training run directory).")
     parser.add_argument("--input", required=True, help="Image, folder of images, or video (mp4/avi/mov/mkv).")
     parser.add_argument("--output", required=True, help="Output folder.")
     parser.add_argument("--adapter", help="Named adapter of the export to use (one per endoscope).")
     parser.add_argument("--merged", action="store_true", help="Use the export's merged DepthNet (no PEFT at run time).")
-    parser.add_argument("--runtime", choices=["torch", "onnx"], default="torch",
-                        help="torch (default), or onnx: the export's depth_net.onnx through onnxruntime (needs dvlora[deploy]).")
+    parser.add_argument(
+        "--runtime",
+        choices=["torch", "onnx"],
+        default="torch",
+        help="torch (default), or onnx: the export's depth_net.onnx through onnxruntime (needs dvlora[deploy]).",
+    )
     parser.add_argument("--format", nargs="+", default=["png"], choices=["png", "npy"], help="Depth file format(s).")
     parser.add_argument("--no-preview", action="store_true", help="Do not write colour-mapped previews.")
     parser.add_argument("--video", action="store_true", help="Also write side_by_side.mp4 (input | depth).")
     parser.add_argument("--ply", action="store_true", help="Also write a coloured point cloud per frame.")
-    parser.add_argument("--intrinsics", type=float, nargs=4, metavar=("FX", "FY", "CX", "CY"),
-                        help="Normalised intrinsics for --ply (default: the model's learned ones).")
+    parser.add_argument(
+        "--intrinsics",
+        type=float,
+        nargs=4,
+        metavar=("FX", "FY", "CX", "CY"),
+        help="Normalised intrinsics for --ply (default: the model's learned ones).",
+    )
     parser.add_argument("--batch-size", type=int, default=4, help="Frames per forward pass.")
     return parser
 
@@ -48,14 +58,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             model = load_onnx_model(args.model, adapter=args.adapter)
         else:
             model = load_model(args.model, adapter=args.adapter, merged=args.merged)
-        report = run_inference(model, args.input, args.output, formats=args.format, preview=not args.no_preview,
-                               video=args.video, ply=args.ply, intrinsics=args.intrinsics, batch_size=args.batch_size)
-    except (ExportError, InputError, ValueError, FileNotFoundError, FileExistsError, NotADirectoryError,
-            MissingExtraError) as error:
+        report = run_inference(
+            model,
+            args.input,
+            args.output,
+            formats=args.format,
+            preview=not args.no_preview,
+            video=args.video,
+            ply=args.ply,
+            intrinsics=args.intrinsics,
+            batch_size=args.batch_size,
+        )
+    except (
+        ExportError,
+        InputError,
+        ValueError,
+        FileNotFoundError,
+        FileExistsError,
+        NotADirectoryError,
+        MissingExtraError,
+    ) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    print(f"{report.frames} frames in {report.seconds:.1f} s ({report.fps:.2f} frames/s), adapter "
-          f"{model.adapter!r}; outputs in {report.output_dir}")
+    print(
+        f"{report.frames} frames in {report.seconds:.1f} s ({report.fps:.2f} frames/s), adapter "
+        f"{model.adapter!r}; outputs in {report.output_dir}"
+    )
     return 0
 
 

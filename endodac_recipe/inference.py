@@ -96,7 +96,9 @@ def _video_frames(path: Path) -> tuple[Iterator[tuple[str, np.ndarray]], Optiona
             for i, frame in enumerate(container.decode(stream)):
                 yield f"{i:06d}", frame.to_ndarray(format="rgb24")
         except av.error.FFmpegError as error:
-            raise InputError(f"cannot decode video {path}: {error}. Check the file, or convert it with ffmpeg.") from error
+            raise InputError(
+                f"cannot decode video {path}: {error}. Check the file, or convert it with ffmpeg."
+            ) from error
         finally:
             container.close()
 

@@ -186,9 +186,7 @@ def edge_aware_smoothness(values: Tensor, image: Tensor) -> Tensor:
     return grad_x.mean() + grad_y.mean()
 
 
-def appearance_flow_smoothness(
-    appearance_flow: Tensor, target: Tensor, registration: Tensor, mask: Tensor
-) -> Tensor:
+def appearance_flow_smoothness(appearance_flow: Tensor, target: Tensor, registration: Tensor, mask: Tensor) -> Tensor:
     """Masked edge-aware smoothness of the appearance flow, AF-SfMLearner's S_b.
 
     ``S_b = sum(mean_c|dx A| e^{-mean_c|dx (I_0 - W)|} M_x) / sum(M_x) + (same in y)``, where

@@ -60,8 +60,8 @@ __all__ = [
 ArrayLike = np.ndarray | torch.Tensor | Sequence[float]
 
 #: Ground-truth depth caps (min, max) in mm per data set, exclusive on both ends (``evaluate_depth.py``
-#: of AF-SfMLearner and EndoDAC; C3VD's 100 mm is EndoDAC's). Hamlyn uses EndoDAC's evaluator (150 mm), not EDaM's 1-300 mm: numbers with other caps are
-#: not comparable to the paper's Table 1.
+#: of AF-SfMLearner and EndoDAC; C3VD's 100 mm is EndoDAC's). Hamlyn uses EndoDAC's evaluator (150 mm), not EDaM's
+#: 1-300 mm: numbers with other caps are not comparable to the paper's Table 1.
 DEPTH_CAPS_MM: dict[str, tuple[float, float]] = {
     "scared": (1e-3, 150.0),
     "hamlyn": (1e-3, 150.0),
@@ -473,7 +473,9 @@ class DepthEvaluation:
             ratio_median=ratio_median,
             ratio_std=ratio_std,
             # Frames given through add() carry no ground truth: then there is no floor on the same frames.
-            floor=DepthErrors.from_array(np.mean(np.stack(self._floor), axis=0)) if len(self._floor) == len(self._errors) else None,
+            floor=DepthErrors.from_array(np.mean(np.stack(self._floor), axis=0))
+            if len(self._floor) == len(self._errors)
+            else None,
         )
 
 
@@ -810,7 +812,11 @@ def format_markdown(results: EvaluationResults) -> str:
         lines.append("")
     if results.pose:
         lines += ["## Pose", ""]
-        header = ["Method", *(f"ATE ↓ ({p.name})" for p in results.pose), *(f"RE ↓ ({p.name}, rad)" for p in results.pose)]
+        header = [
+            "Method",
+            *(f"ATE ↓ ({p.name})" for p in results.pose),
+            *(f"RE ↓ ({p.name}, rad)" for p in results.pose),
+        ]
         row = [
             results.label,
             *(f"{p.ate_mean:.4f} ± {p.ate_std:.4f}" for p in results.pose),

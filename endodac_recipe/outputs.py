@@ -55,9 +55,7 @@ def _depth_2d(depth: np.ndarray, name: str = "depth") -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
-def save_depth_png16(
-    path: str | Path, depth_mm: np.ndarray, scale: float = DEFAULT_DEPTH_UNITS_PER_MM
-) -> None:
+def save_depth_png16(path: str | Path, depth_mm: np.ndarray, scale: float = DEFAULT_DEPTH_UNITS_PER_MM) -> None:
     """Write depth as a single-channel 16-bit PNG: code = round(depth_mm · scale).
 
     The scale (codes per mm) is stored in the PNG text chunk ``depth_units_per_mm`` so that
@@ -107,9 +105,7 @@ def load_depth_png16(path: str | Path, scale: float | None = None) -> np.ndarray
         raise ValueError(f"{path}: expected a single-channel 16-bit PNG, got array {code.shape} {code.dtype}")
     if scale is None:
         if stored is None:
-            raise ValueError(
-                f"{path} has no '{_PNG_SCALE_KEY}' text chunk; pass scale= (codes per mm) explicitly"
-            )
+            raise ValueError(f"{path} has no '{_PNG_SCALE_KEY}' text chunk; pass scale= (codes per mm) explicitly")
         scale = float(stored)
     return (code.astype(np.float64) / scale).astype(np.float32)
 
@@ -246,13 +242,20 @@ def write_ply(path: str | Path, points: np.ndarray, colors: np.ndarray | None = 
         if c.shape != p.shape:
             raise ValueError(f"colors: expected {p.shape} like points, got {c.shape}")
         if c.dtype != np.uint8:
-            raise TypeError(f"colors must be uint8 RGB, got {c.dtype}; convert with (rgb * 255).round().astype(np.uint8)")
+            raise TypeError(
+                f"colors must be uint8 RGB, got {c.dtype}; convert with (rgb * 255).round().astype(np.uint8)"
+            )
         fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     vertex = np.empty(p.shape[0], dtype=fields)
     vertex["x"], vertex["y"], vertex["z"] = p[:, 0], p[:, 1], p[:, 2]
     if c is not None:
         vertex["red"], vertex["green"], vertex["blue"] = c[:, 0], c[:, 1], c[:, 2]
-    header = ["ply", "format binary_little_endian 1.0", "comment written by endodac_recipe", f"element vertex {p.shape[0]}"]
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        "comment written by endodac_recipe",
+        f"element vertex {p.shape[0]}",
+    ]
     header += ["property float x", "property float y", "property float z"]
     if c is not None:
         header += ["property uchar red", "property uchar green", "property uchar blue"]

@@ -64,13 +64,17 @@ def build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--sequences", type=int, help=f"sequences (default: {defaults.num_sequences}; source: by frames)")
     syn.add_argument("--val-sequences", type=int, help=f"val sequences (default {defaults.val_sequences})")
     syn.add_argument(
-        "--test-sequences", type=int, help=f"test sequences, the first two also pose sequences (default {defaults.test_sequences})"
+        "--test-sequences",
+        type=int,
+        help=f"test sequences, the first two also pose sequences (default {defaults.test_sequences})",
     )
     syn.add_argument(
         "--scenes",
         nargs="+",
         choices=SCENE_STYLES,
-        help=f"scene styles cycled over the sequences (default: {' '.join(DEFAULT_SCENES)}; heightfield: the flat wall)",
+        help=(
+            f"scene styles cycled over the sequences (default: {' '.join(DEFAULT_SCENES)}; heightfield: the flat wall)"
+        ),
     )
     syn.add_argument(
         "--scene-points",

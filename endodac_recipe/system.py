@@ -94,7 +94,9 @@ def image_pyramid(image: Tensor, num_scales: int = NUM_SCALES) -> tuple[Tensor, 
     levels = [image]
     h, w = image.shape[-2:]
     for s in range(1, num_scales):
-        levels.append(F.interpolate(levels[-1], size=(h // 2**s, w // 2**s), mode="bilinear", antialias=True, align_corners=False))
+        levels.append(
+            F.interpolate(levels[-1], size=(h // 2**s, w // 2**s), mode="bilinear", antialias=True, align_corners=False)
+        )
     return tuple(levels)
 
 
@@ -183,7 +185,12 @@ class EndoDACSystem(nn.Module):
             )
         return [
             compute_lighting_terms(
-                position, transform, target, batch.frame(f), target_aug=target_aug, source_aug=batch.frame(f, augmented=True)
+                position,
+                transform,
+                target,
+                batch.frame(f),
+                target_aug=target_aug,
+                source_aug=batch.frame(f, augmented=True),
             )
             for f in self._sources(batch)
         ]

@@ -39,8 +39,12 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
 
     result = train(config, quiet=quiet)
     files = RunFiles(result.run_dir)
-    written: dict[str, Path] = {"run": files.root, "config": files.config, "checkpoint": files.checkpoint,
-                                "tensorboard": files.tensorboard}
+    written: dict[str, Path] = {
+        "run": files.root,
+        "config": files.config,
+        "checkpoint": files.checkpoint,
+        "tensorboard": files.tensorboard,
+    }
     if not PartialState().is_main_process:
         return written
     print(
@@ -92,8 +96,15 @@ def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path
         print(f"no evaluation: --eval-data {kind} needs --eval-data-path.")
         return None
     # The networks just trained, not a reload from disk (the last checkpoint holds the same tensors).
-    report = evaluate_model(model_of_run(system, config, files.root), kind, path, files.root, label=files.root.name,
-                            meta={"run": str(files.root)}, notes=() if config.weights else (RANDOM_WEIGHTS_NOTE,))
+    report = evaluate_model(
+        model_of_run(system, config, files.root),
+        kind,
+        path,
+        files.root,
+        label=files.root.name,
+        meta={"run": str(files.root)},
+        notes=() if config.weights else (RANDOM_WEIGHTS_NOTE,),
+    )
     print(report.markdown)
     written["metrics"] = report.json_path
     written["metrics_md"] = report.markdown_path
@@ -107,7 +118,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         config = config_from_arguments(args)
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
-    command = "python -m endodac_recipe.train " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    command = "python -m endodac_recipe.train " + " ".join(
+        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
+    )
     from endodac_recipe.training import TrainingDivergedError
 
     try:

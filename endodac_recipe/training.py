@@ -1,4 +1,6 @@
-"""The EndoDAC training loop (paper §2-3; BeileiCui/EndoDAC ``trainer_end_to_end.py``): two AdamW optimisers, DV-LoRA phases, checkpoints.
+"""The EndoDAC training loop (paper §2-3; BeileiCui/EndoDAC ``trainer_end_to_end.py``).
+
+Two AdamW optimisers, DV-LoRA phases, checkpoints.
 
 Per batch, with the lighting modules on:
   1. ``flow`` stage: only the optical-flow network is in train mode; L0 steps the flow optimiser;
@@ -153,9 +155,7 @@ def build_training_data(config: TrainConfig, data_path: Path, augment: bool = Tr
             "--camera-intrinsics FX FY CX CY (normalised), or --intrinsics learn."
         )
     if len(dataset) < config.batch_size:
-        raise ValueError(
-            f"the training data has {len(dataset)} samples, fewer than --batch-size {config.batch_size}."
-        )
+        raise ValueError(f"the training data has {len(dataset)} samples, fewer than --batch-size {config.batch_size}.")
     return dataset
 
 
@@ -198,7 +198,9 @@ def _load_trainable_state(system: EndoDACSystem, state: dict[str, torch.Tensor],
     own = system.state_dict()
     for key, value in state.items():
         if own[key].shape != value.shape:
-            raise ValueError(f"checkpoint tensor {key} has shape {tuple(value.shape)}, the run has {tuple(own[key].shape)}.")
+            raise ValueError(
+                f"checkpoint tensor {key} has shape {tuple(value.shape)}, the run has {tuple(own[key].shape)}."
+            )
         own[key].copy_(value)
 
 
@@ -217,8 +219,21 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 #: Options a resumed run may change: where it stops, how it logs and what it does afterwards.
 RESUMABLE_CHANGES = frozenset(
-    {"output_dir", "resume", "max_steps", "epochs", "num_workers", "checkpoint_every", "log_every", "evaluate",
-     "export", "eval_data", "eval_data_path", "skip_bad", "data_path"}
+    {
+        "output_dir",
+        "resume",
+        "max_steps",
+        "epochs",
+        "num_workers",
+        "checkpoint_every",
+        "log_every",
+        "evaluate",
+        "export",
+        "eval_data",
+        "eval_data_path",
+        "skip_bad",
+        "data_path",
+    }
 )
 
 
@@ -245,7 +260,9 @@ def _finite_or_raise(
         finite = bool(accelerator.reduce(flag, reduction="sum").item() == accelerator.num_processes)
     if not finite:
         last = files.checkpoint if files.checkpoint.is_file() else None
-        where = f"the last good checkpoint is {last} (resume with --resume)" if last else "no checkpoint was written yet"
+        where = (
+            f"the last good checkpoint is {last} (resume with --resume)" if last else "no checkpoint was written yet"
+        )
         raise TrainingDivergedError(
             f"the {stage} loss is {value} at step {step} (on this or another process); training stopped, {where}. "
             "Lower --lr, or check the data."
@@ -371,8 +388,14 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
                 "epoch": epoch,
                 "batch_in_epoch": batch_in_epoch,
                 "trained": _trainable_state(inner, set(trainable)),
-                "optimizers": {"main": main_opt.optimizer.state_dict(), "flow": flow_opt.optimizer.state_dict() if flow_opt else None},
-                "schedulers": {"main": main_sched.state_dict(), "flow": flow_sched.state_dict() if flow_sched else None},
+                "optimizers": {
+                    "main": main_opt.optimizer.state_dict(),
+                    "flow": flow_opt.optimizer.state_dict() if flow_opt else None,
+                },
+                "schedulers": {
+                    "main": main_sched.state_dict(),
+                    "flow": flow_sched.state_dict() if flow_sched else None,
+                },
                 "phases": phases.state_dict() if phases else None,
                 "rng": _rng_state(),
                 "scaler": accelerator.scaler.state_dict() if accelerator.scaler is not None else None,
@@ -383,9 +406,14 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
     losses: list[float] = []
     photometric: list[float] = []
     progress = tqdm(
-        total=total_steps, initial=step, desc="train", unit="step", disable=quiet or not accelerator.is_local_main_process
+        total=total_steps,
+        initial=step,
+        desc="train",
+        unit="step",
+        disable=quiet or not accelerator.is_local_main_process,
     )
     last_time, last_step = time.perf_counter(), step
+
     def end_epoch() -> None:
         nonlocal epoch, batch_in_epoch
         epoch += 1
@@ -431,7 +459,16 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
                 last_time, last_step = now, step
                 progress.set_postfix(loss=f"{loss:.4f}", samples_s=f"{rate:.1f}")
                 if writer is not None:
-                    _log(writer, step, out, inner, main_opt, phases, batch, images=step % (4 * max(1, config.log_every)) == 0)
+                    _log(
+                        writer,
+                        step,
+                        out,
+                        inner,
+                        main_opt,
+                        phases,
+                        batch,
+                        images=step % (4 * max(1, config.log_every)) == 0,
+                    )
             epoch_done = batch_in_epoch >= steps_per_epoch
             if epoch_done:
                 end_epoch()
@@ -467,7 +504,9 @@ def train(config: TrainConfig, *, stop_after: Optional[int] = None, quiet: bool 
     return result
 
 
-def _log(writer, step: int, out: StageOutput, system: EndoDACSystem, optimizer, phases, batch: TrainBatch, images: bool) -> None:
+def _log(
+    writer, step: int, out: StageOutput, system: EndoDACSystem, optimizer, phases, batch: TrainBatch, images: bool
+) -> None:
     for name, value in out.breakdown.scalars("loss/").items():
         writer.add_scalar(name, value, step)
     writer.add_scalar("lr/main", optimizer.param_groups[0]["lr"], step)
@@ -486,7 +525,9 @@ def _log(writer, step: int, out: StageOutput, system: EndoDACSystem, optimizer, 
             writer.add_image(f"warped/from_{f:+d}", warped[0].clamp(0, 1), step)
 
 
-def load_trained_system(run_dir: Path | str, checkpoint: Optional[Path] = None) -> tuple[EndoDACSystem, TrainConfig, dict]:
+def load_trained_system(
+    run_dir: Path | str, checkpoint: Optional[Path] = None
+) -> tuple[EndoDACSystem, TrainConfig, dict]:
     """Rebuild a run's networks from ``config.yaml``, its base weights and its last checkpoint (CPU, eval mode)."""
     files = RunFiles(Path(run_dir))
     if not files.config.is_file():

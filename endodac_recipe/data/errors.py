@@ -23,9 +23,7 @@ class DataWarning(UserWarning):
 _SHOWN = 5
 
 
-def raise_or_warn_problems(
-    problems: Sequence[str], *, total: int, what: str, skip_bad: bool, fix: str
-) -> None:
+def raise_or_warn_problems(problems: Sequence[str], *, total: int, what: str, skip_bad: bool, fix: str) -> None:
     """Raise a :class:`DataError` listing ``problems``, or warn with their count when ``skip_bad``.
 
     Args:

@@ -1,4 +1,6 @@
-"""SCARED in the AF-SfMLearner layout (ShuweiShao/AF-SfMLearner ``datasets/scared_dataset.py``, ``splits/endovis/``), also written by the synthetic generator.
+"""SCARED in the AF-SfMLearner layout (ShuweiShao/AF-SfMLearner ``datasets/scared_dataset.py``, ``splits/endovis/``).
+
+The synthetic generator writes the same layout.
 
 Layout under the data root::
 

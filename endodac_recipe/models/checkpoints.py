@@ -90,7 +90,9 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
         try:
             return safetensors.torch.load_file(str(path), device="cpu")
         except (safetensors.SafetensorError, OSError) as error:
-            raise ValueError(f"{path} is not a Depth Anything checkpoint: not a readable safetensors file ({error}).") from None
+            raise ValueError(
+                f"{path} is not a Depth Anything checkpoint: not a readable safetensors file ({error})."
+            ) from None
     try:
         obj = torch.load(str(path), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
@@ -102,9 +104,13 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
         raise ValueError(f"{path} is not a Depth Anything checkpoint: not a file written by torch.save.") from None
     except (RuntimeError, EOFError, OSError) as error:  # e.g. a truncated zip archive
         first_line = (str(error).splitlines() or [type(error).__name__])[0]
-        raise ValueError(f"{path} is not a Depth Anything checkpoint: not a readable torch file ({first_line}).") from None
+        raise ValueError(
+            f"{path} is not a Depth Anything checkpoint: not a readable torch file ({first_line})."
+        ) from None
     if not isinstance(obj, Mapping):  # a bad file is bad input (ValueError), as for every other file check
-        raise ValueError(f"{path} is not a Depth Anything checkpoint: it holds a {type(obj).__name__}, not a state dict.")  # noqa: TRY004
+        raise ValueError(
+            f"{path} is not a Depth Anything checkpoint: it holds a {type(obj).__name__}, not a state dict."
+        )  # noqa: TRY004
     for wrapper in ("model", "state_dict"):
         if wrapper in obj and isinstance(obj[wrapper], Mapping):
             raise ValueError(
@@ -113,7 +119,9 @@ def _read_tensors(path: Path) -> dict[str, torch.Tensor]:
             )
     bad = [k for k, v in obj.items() if not isinstance(v, torch.Tensor)]
     if bad:
-        raise ValueError(f"{path} is not a Depth Anything checkpoint: non-tensor entries {bad[:_SHOW]}; expected a plain state dict.")
+        raise ValueError(
+            f"{path} is not a Depth Anything checkpoint: non-tensor entries {bad[:_SHOW]}; expected a plain state dict."
+        )
     return dict(obj)
 
 

@@ -121,7 +121,9 @@ class DepthNetConfig:
 
     def __post_init__(self) -> None:
         if isinstance(self.encoder, str) and self.encoder not in ENCODERS:
-            raise ValueError(f"unknown encoder {self.encoder!r}; choose one of {sorted(ENCODERS)} or pass an EncoderSpec")
+            raise ValueError(
+                f"unknown encoder {self.encoder!r}; choose one of {sorted(ENCODERS)} or pass an EncoderSpec"
+            )
         if self.version not in ("v1", "v2"):
             raise ValueError(f"version must be 'v1' or 'v2', got {self.version!r}")
         if self.layer_indices is not None:
@@ -212,9 +214,7 @@ def dinov2_interpolate_pos_embed(
     dim = pos_embed.shape[-1]
     patch = pos_embed[:, 1:].float().reshape(1, m, m, dim).permute(0, 3, 1, 2)
     # scale_factor (not size) is what DINOv2 passes; the two give different sampling positions.
-    patch = F.interpolate(
-        patch, scale_factor=((gh + offset) / m, (gw + offset) / m), mode="bicubic", antialias=False
-    )
+    patch = F.interpolate(patch, scale_factor=((gh + offset) / m, (gw + offset) / m), mode="bicubic", antialias=False)
     if tuple(patch.shape[-2:]) != (gh, gw):
         raise RuntimeError(f"pos-embed resampling gave {tuple(patch.shape[-2:])}, expected {(gh, gw)}")
     patch = patch.permute(0, 2, 3, 1).reshape(1, gh * gw, dim).to(pos_embed.dtype)
@@ -304,7 +304,10 @@ class DepthNet(nn.Module):
         if h % PATCH_SIZE == 0 and w % PATCH_SIZE == 0:
             return h, w
         if self.config.resize_to_patch_multiple:
-            return (max(PATCH_SIZE, round(h / PATCH_SIZE) * PATCH_SIZE), max(PATCH_SIZE, round(w / PATCH_SIZE) * PATCH_SIZE))
+            return (
+                max(PATCH_SIZE, round(h / PATCH_SIZE) * PATCH_SIZE),
+                max(PATCH_SIZE, round(w / PATCH_SIZE) * PATCH_SIZE),
+            )
         raise ValueError(
             f"input size {h}x{w} is not a multiple of the ViT patch size {PATCH_SIZE}: resize it "
             f"(e.g. to {math.ceil(h / PATCH_SIZE) * PATCH_SIZE}x{math.ceil(w / PATCH_SIZE) * PATCH_SIZE}), "

@@ -234,6 +234,9 @@ class DPTHead(nn.Module):
         return out.squeeze(1)
 
     def multiscale(self, paths: FusionPaths, scales: Sequence[int] = (0, 1, 2, 3)) -> list[torch.Tensor]:
-        """EndoDAC's sigmoid disparities at ``scales`` (decoder s reads ``path{s+1}``): (B, 1, 2 h_s, 2 w_s) in (0, 1)."""
+        """EndoDAC's sigmoid disparities at ``scales``: (B, 1, 2 h_s, 2 w_s) in (0, 1).
+
+        Decoder s reads ``path{s+1}``.
+        """
         decoders, inputs = self.decoders(), paths.finest_first()
         return [torch.sigmoid(decoders[s](inputs[s])) for s in scales]

@@ -342,9 +342,7 @@ def compute_lighting_terms_batched(
         with torch.no_grad(), GroupedBatchNorm(position_net, n) as rev_stats:
             reverse0 = position_net(tgt_aug, src_aug).flow[0]
         # the per-frame path updates BatchNorm with frame i's forward pass, then its reverse pass
-        apply_running_stats(
-            [u for i in range(n) for u in (fwd_stats.chunk_stats(i), rev_stats.chunk_stats(i))]
-        )
+        apply_running_stats([u for i in range(n) for u in (fwd_stats.chunk_stats(i), rev_stats.chunk_stats(i))])
     else:
         # frozen network in eval mode: one call for both directions of every frame
         with torch.no_grad():

@@ -45,7 +45,9 @@ class SurfaceConfig:
 
     distance_mm: float = field(
         default=70.0,
-        metadata={"help": "wall styles: mean surface distance ahead of the mean camera; lumen styles: end-wall distance"},
+        metadata={
+            "help": "wall styles: mean surface distance ahead of the mean camera; lumen styles: end-wall distance"
+        },
     )
     distance_jitter: float = field(
         default=0.25, metadata={"help": "each sequence scales distance_mm by U(1 - j, 1 + j)"}
@@ -187,7 +189,12 @@ class TrajectoryConfig:
             raise ValueError(f"TrajectoryConfig.max_tilt_deg must be in (0, 40], got {self.max_tilt_deg}.")
 
 
-_NESTED = (("surface", SurfaceConfig), ("texture", TextureConfig), ("light", LightConfig), ("trajectory", TrajectoryConfig))
+_NESTED = (
+    ("surface", SurfaceConfig),
+    ("texture", TextureConfig),
+    ("light", LightConfig),
+    ("trajectory", TrajectoryConfig),
+)
 
 
 @dataclass
@@ -263,7 +270,9 @@ class SyntheticConfig:
         if self.scene_points not in ("all", "eval"):
             raise ValueError(f"SyntheticConfig.scene_points must be 'all' or 'eval', got {self.scene_points!r}.")
         if self.noise_std < 0 or not 0 <= self.vignetting < 1 or not 0 <= self.appearance_variation <= 1:
-            raise ValueError("SyntheticConfig needs noise_std >= 0, vignetting in [0, 1), appearance_variation in [0, 1].")
+            raise ValueError(
+                "SyntheticConfig needs noise_std >= 0, vignetting in [0, 1), appearance_variation in [0, 1]."
+            )
         if not 0 <= self.png_compress_level <= 9:
             raise ValueError("SyntheticConfig.png_compress_level must be in 0..9.")
 

@@ -364,7 +364,11 @@ class Tube:
             start = torch.maximum(t_lo.index_select(0, rest), t_top.index_select(0, rest))
             late = (start < t_cap).nonzero().squeeze(1)
             rows = rest.index_select(0, late)
-            march(rows, start.index_select(0, late), torch.minimum(t_hi.index_select(0, rows), t_cap.index_select(0, late)))
+            march(
+                rows,
+                start.index_select(0, late),
+                torch.minimum(t_hi.index_select(0, rows), t_cap.index_select(0, late)),
+            )
         sel = found.nonzero().squeeze(1)
         if sel.numel():
             dd = dirs.index_select(1, sel)
