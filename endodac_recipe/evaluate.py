@@ -1,95 +1,10 @@
-"""``python -m endodac_recipe.evaluate --run DIR [--data KIND --data-path PATH]``: evaluate a model.
+"""``python -m endodac_recipe.evaluate``: the ``endodac evaluate`` command (:mod:`endodac_recipe.cli.evaluate`)."""
 
-Depth (Abs Rel, Sq Rel, RMSE, RMSE log, δ<1.25, δ<1.25², δ<1.25³) with the published protocol of the
-data set: per-image median scaling, caps SCARED 1e-3-150 mm, Hamlyn 1e-3-150 mm (as EndoDAC), C3VD
-1e-3-100 mm, disparity resized to the ground-truth size; pose: 5-frame-snippet ATE and rotation error on
-the pose sequences (SCARED / synthetic); intrinsics: learned fx, fy, cx, cy (normalised) mean ± std and %
-error. Writes metrics.json and metrics.md (the paper's column order) into the run (or --output).
-"""
-
-from __future__ import annotations
-
-import argparse
 import sys
-from pathlib import Path
-from typing import Optional, Sequence
 
+from endodac_recipe.cli.evaluate import build_parser, main
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m endodac_recipe.evaluate",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--run", required=True, help="Training run directory, or an export folder.")
-    parser.add_argument(
-        "--data",
-        choices=["synthetic", "scared", "hamlyn", "c3vd"],
-        help="Evaluation data (default: the run's training data).",
-    )
-    parser.add_argument("--data-path", help="Root of the evaluation data (default: the run's).")
-    parser.add_argument("--split", default="test", help="Split for synthetic / scared (default: test).")
-    parser.add_argument("--adapter", help="Adapter of an export to evaluate (default: its first).")
-    parser.add_argument("--batch-size", type=int, default=4, help="Frames per forward pass.")
-    parser.add_argument("--output", help="Where metrics.json / metrics.md go (default: the run directory).")
-    return parser
-
-
-def _started_from_random_weights(model: Path) -> bool:
-    """Whether the DepthNet of a run or an export was a random network rather than --weights."""
-    import json
-
-    from endodac_recipe.config import TrainConfig
-    from endodac_recipe.exporting import EXPORT_JSON
-
-    if (model / EXPORT_JSON).is_file():
-        return json.loads((model / EXPORT_JSON).read_text())["base"].get("weights") is None
-    return not TrainConfig.from_yaml(model / "config.yaml").weights
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
-    from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
-    from endodac_recipe.evaluation import evaluate_model
-    from endodac_recipe.exporting import ExportError, load_model
-    from endodac_recipe.training import resolve_data_path
-
-    run = Path(args.run)
-    try:
-        model = load_model(run, adapter=args.adapter)
-        kind, path = args.data, args.data_path
-        if kind is None or path is None:
-            config_file = run / "config.yaml"
-            if not config_file.is_file():
-                raise ValueError(f"{run} is not a training run: pass --data and --data-path.")
-            config = TrainConfig.from_yaml(config_file)
-            kind = kind or (config.eval_data or config.data)
-            if path is None:
-                if config.eval_data_path and kind == (config.eval_data or config.data):
-                    path = config.eval_data_path
-                elif kind == config.data:
-                    path = str(resolve_data_path(config))
-            if path is None:
-                raise ValueError(f"--data {kind}: pass --data-path.")
-        notes = (RANDOM_WEIGHTS_NOTE,) if _started_from_random_weights(run) else ()
-        report = evaluate_model(
-            model,
-            kind,
-            Path(path),
-            Path(args.output or run),
-            split=args.split,
-            batch_size=args.batch_size,
-            label=run.name,
-            meta={"model": str(run), "adapter": model.adapter},
-            notes=notes,
-        )
-    except (ExportError, ValueError, FileNotFoundError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    print(report.markdown)
-    print(f"wrote {report.json_path} and {report.markdown_path}")
-    return 0
-
+__all__ = ["build_parser", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

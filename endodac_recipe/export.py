@@ -1,82 +1,10 @@
-"""``python -m endodac_recipe.export --run DIR --output DIR [--merge]``: export a trained run.
+"""``python -m endodac_recipe.export``: the ``endodac export`` command (:mod:`endodac_recipe.cli.export`)."""
 
-Writes the DV-LoRA adapter in PEFT's format (adapter_config.json + adapter_model.safetensors, with
-the four multi-scale decoders), the Pose-Intrinsics net as safetensors, ``endodac_export.json`` (how to
-rebuild the model) and a model card. ``--merge`` adds one safetensors DepthNet with the adapters merged;
-``--onnx`` (implies ``--merge``) also writes it as ``onnx/<name>/depth_net.onnx``, checked against onnxruntime
-(needs ``pip install 'dvlora[deploy]'``).
-Export a second run into the same folder with another ``--adapter-name`` to keep one adapter per
-endoscope over one frozen DepthNet.
-"""
-
-from __future__ import annotations
-
-import argparse
-import json
-import shlex
 import sys
-from pathlib import Path
-from typing import Optional, Sequence
 
+from endodac_recipe.cli.export import build_parser, main
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="python -m endodac_recipe.export",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("--run", required=True, help="Training run directory (holds config.yaml and checkpoints/).")
-    parser.add_argument("--output", required=True, help="Export folder (created; may already hold other adapters).")
-    parser.add_argument(
-        "--adapter-name", default="default", help="Name of this adapter in the export (default: default)."
-    )
-    parser.add_argument("--merge", action="store_true", help="Also write merged/<name>.safetensors, adapters merged.")
-    parser.add_argument(
-        "--onnx",
-        action="store_true",
-        help="Also write onnx/<name>/depth_net.onnx, the merged DepthNet (implies --merge; needs dvlora[deploy]).",
-    )
-    parser.add_argument(
-        "--include-base",
-        action="store_true",
-        help="Copy the Depth Anything base weights into the export (default: refer to the file).",
-    )
-    return parser
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    args = build_parser().parse_args(argv)
-    from endodac_recipe.deploy import MissingExtraError
-    from endodac_recipe.exporting import ExportError, export_run, print_sizes
-
-    run = Path(args.run)
-    metrics_path = run / "metrics.json"
-    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
-    if metrics is not None:
-        md = run / "metrics.md"
-        if md.is_file():
-            metrics["markdown"] = md.read_text()
-    command = "python -m endodac_recipe.export " + " ".join(
-        shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:])
-    )
-    try:
-        out = export_run(
-            run,
-            args.output,
-            adapter_name=args.adapter_name,
-            merge=args.merge,
-            include_base=args.include_base,
-            metrics=metrics,
-            command=command,
-            onnx=args.onnx,
-        )
-    except (ExportError, FileNotFoundError, ValueError, MissingExtraError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    print(f"exported {run} to {out}:")
-    print_sizes(out)
-    return 0
-
+__all__ = ["build_parser", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,46 @@
+"""The ``endodac`` command: ``endodac prepare|train|evaluate|export|infer ...``.
+
+Every subcommand is a module of this package with ``build_parser(prog)`` and ``main(argv, prog) -> int``;
+``python -m endodac_recipe.<command>`` runs the same module under its own name. Nothing heavy (torch,
+PEFT, transformers) is imported until a subcommand runs, so ``--help`` answers at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+from typing import Optional
+
+#: The subcommands, in the order a run goes through them, with the line ``endodac --help`` shows.
+COMMANDS: dict[str, str] = {
+    "prepare": "write data sets (synthetic endoscopy, raw SCARED, the synthetic foundation model)",
+    "train": "self-supervised training, then evaluation and export of the adapter",
+    "evaluate": "depth / pose / intrinsics metrics of a run or an export (JSON + Markdown)",
+    "export": "PEFT adapter, heads and model card of a run; --merge, --onnx",
+    "infer": "depth for an image, a folder of frames or a video",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser: it only picks the subcommand (which parses the rest itself)."""
+    parser = argparse.ArgumentParser(
+        prog="endodac",
+        description="EndoDAC: self-supervised endoscopic depth with DV-LoRA + ConvNeck. "
+        "Run `endodac COMMAND --help` for a command's options.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, summary in COMMANDS.items():
+        sub.add_parser(name, help=summary, add_help=False)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run ``endodac COMMAND ...``; returns the command's exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # Only the first word goes to this parser: `-h` / a missing or unknown command answer here, the rest
+    # (the subcommand's own `--help` included) belongs to the subcommand.
+    command = build_parser().parse_args(argv[:1]).command
+    module = importlib.import_module(f"endodac_recipe.cli.{command}")
+    return module.main(argv[1:], prog=f"endodac {command}")

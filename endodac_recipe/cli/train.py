@@ -1,0 +1,137 @@
+"""``python -m endodac_recipe.train``: train EndoDAC, then evaluate and export the adapter.
+
+With no arguments it trains on the built-in synthetic endoscopy data (generated on first use) with a
+small ViT-S DepthNet at 128×160, in a few minutes on a CPU, evaluates on the synthetic test split and
+exports the adapter. ``--config run.yaml`` and one flag per option set everything else; the resolved
+config is saved as ``<output-dir>/config.yaml``. Multi-process: ``accelerate launch --num_processes 2
+-m endodac_recipe.train ...`` (the batch is split across processes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Optional, Sequence
+
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, add_config_arguments, config_from_arguments
+
+#: How the command is called when run as a module (``endodac train`` passes its own name).
+PROG = "python -m endodac_recipe.train"
+
+
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--config", help="YAML file of options (flags given here override it).")
+    add_config_arguments(parser)
+    return parser
+
+
+def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False) -> dict[str, Path]:
+    """Train, then (main process only) evaluate and export. Returns the paths it wrote."""
+    from accelerate import PartialState
+
+    from endodac_recipe.training import RunFiles, train
+
+    result = train(config, quiet=quiet)
+    files = RunFiles(result.run_dir)
+    written: dict[str, Path] = {
+        "run": files.root,
+        "config": files.config,
+        "checkpoint": files.checkpoint,
+        "tensorboard": files.tensorboard,
+    }
+    if not PartialState().is_main_process:
+        return written
+    print(
+        f"trained {result.steps} steps in {result.seconds:.0f} s; phase {result.phase}; photometric loss "
+        f"{result.photometric_start:.4f} -> {result.photometric_end:.4f}"
+    )
+    if not config.weights:
+        print(RANDOM_WEIGHTS_NOTE)
+    metrics = None
+    if config.evaluate:
+        metrics = _evaluate_after_training(config, files, written, result.system)
+    if config.export:
+        from endodac_recipe.exporting import export_run, print_sizes
+
+        # The run's own export is regenerated (after --resume too): built aside, then swapped in. A staging
+        # folder left by a killed run is removed first.
+        for stale in files.root.glob(".export-*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        staging = Path(tempfile.mkdtemp(prefix=".export-", dir=files.root))
+        export_run(files.root, staging, merge=False, metrics=metrics, command=command)
+        if files.export.exists():
+            shutil.rmtree(files.export)
+        staging.rename(files.export)
+        written["export"] = files.export
+        print(f"exported the adapter to {written['export']}:")
+        print_sizes(written["export"])
+    print("\nwhere everything went:")
+    for name, path in written.items():
+        print(f"  {name:12s} {path}")
+    return written
+
+
+def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path], system) -> Optional[dict]:
+    import json
+
+    from endodac_recipe.evaluation import evaluate_model
+    from endodac_recipe.exporting import model_of_run
+    from endodac_recipe.training import resolve_data_path
+
+    kind = config.eval_data or config.data
+    if kind not in ("synthetic", "scared", "hamlyn", "c3vd"):
+        print(f"no evaluation: --data {kind} has no ground truth (pass --eval-data scared|hamlyn|c3vd|synthetic).")
+        return None
+    if config.eval_data_path:
+        path = Path(config.eval_data_path)
+    elif kind == config.data:
+        path = resolve_data_path(config)
+    else:
+        print(f"no evaluation: --eval-data {kind} needs --eval-data-path.")
+        return None
+    # The networks just trained, not a reload from disk (the last checkpoint holds the same tensors).
+    report = evaluate_model(
+        model_of_run(system, config, files.root),
+        kind,
+        path,
+        files.root,
+        label=files.root.name,
+        meta={"run": str(files.root)},
+        notes=() if config.weights else (RANDOM_WEIGHTS_NOTE,),
+    )
+    print(report.markdown)
+    written["metrics"] = report.json_path
+    written["metrics_md"] = report.markdown_path
+    return {**json.loads(report.json_path.read_text()), "markdown": report.markdown}
+
+
+def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_arguments(args)
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
+    command = prog + " " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    from endodac_recipe.training import TrainingDivergedError
+
+    try:
+        run(config, command=command)
+    except (TrainingDivergedError, FileExistsError, FileNotFoundError, ValueError) as error:
+        # Bad input and a diverged run end with the message, not a traceback (DataError is a ValueError).
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
