@@ -33,7 +33,7 @@ from safetensors.torch import load_file
 from torch import nn
 
 import dvlora
-from endodac_recipe.checkpointing import save_safetensors
+from endodac_recipe.atomic_files import save_safetensors
 from endodac_recipe.config import TrainConfig
 from endodac_recipe.intrinsics import run_intrinsics
 from endodac_recipe.models import DepthNet, DepthNetConfig, load_depth_anything

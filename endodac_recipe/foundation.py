@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from endodac_recipe.checkpointing import load_checkpoint, save_checkpoint, save_safetensors
+from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint, save_safetensors
 from endodac_recipe.data import SyntheticConfig, ensure_synthetic_dataset
 from endodac_recipe.data.scared import ScaredDepthEvalDataset, ScaredPosePairDataset, write_split_file
 from endodac_recipe.data.synthetic import sequence_layout

@@ -20,13 +20,20 @@ the training resolution.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from endodac_recipe.geometry import check_shape, full_precision
+from endodac_recipe.loss_terms import (
+    LightingTerms,
+    LossWeights,
+    MainLossBreakdown,
+    PositionLossBreakdown,
+    ReprojectionTerms,
+    as_scale_tuple,
+)
 
 __all__ = [
     "LightingTerms",
@@ -214,166 +221,6 @@ def appearance_flow_smoothness(appearance_flow: Tensor, target: Tensor, registra
     return term_x + term_y
 
 
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of the composite losses; defaults are EndoDAC's (``options.py``)."""
-
-    ssim_alpha: float = field(default=0.85, metadata={"help": "alpha of L_p (SSIM weight)."})
-    disparity_smoothness: float = field(
-        default=1e-3, metadata={"help": "lambda_disp of the edge-aware depth smoothness (AF uses 1e-4)."}
-    )
-    position_smoothness: float = field(default=1e-3, metadata={"help": "Weight of the flow smoothness in L0."})
-    transform_constraint: float = field(
-        default=0.01, metadata={"help": "Weight of |R - sg(W^0)| (refined target stays near the registration)."}
-    )
-    transform_smoothness: float = field(
-        default=0.01, metadata={"help": "Weight of the appearance-flow smoothness S_b."}
-    )
-
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.ssim_alpha <= 1.0:
-            raise ValueError(f"ssim_alpha must be in [0, 1], got {self.ssim_alpha}")
-        for name in ("disparity_smoothness", "position_smoothness", "transform_constraint", "transform_smoothness"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-
-
-def _as_tuple(items: Sequence[Tensor], name: str) -> tuple[Tensor, ...]:
-    if isinstance(items, Tensor) or not isinstance(items, Sequence) or len(items) == 0:
-        raise TypeError(f"{name} must be a non-empty sequence of tensors, one per scale")
-    return tuple(items)
-
-
-@dataclass(frozen=True)
-class LightingTerms:
-    """What the lighting modules give the losses for one source frame f (AF-SfMLearner ``trainer_end_to_end.py``).
-
-    Built by :func:`endodac_recipe.models.lighting.compute_lighting_terms`. One entry per scale s.
-
-    Attributes:
-        registration: W_f^s, source f warped by the optical flow of scale s, (B, 3, H, W).
-        appearance_flow: A_f^s upsampled to full resolution, (B, 3, H, W), in [-1, 1].
-        refined: R_f^s = clamp(I_0 + A_f^s M_f, 0, 1), the brightness-corrected target, (B, 3, H, W).
-        flow: F_f^s, the raw optical flow at its native resolution, (B, 2, H/2^s, W/2^s).
-        occlusion_mask: M_f from the scale-0 reverse flow, detached, (B, 1, H, W).
-    """
-
-    registration: tuple[Tensor, ...]
-    appearance_flow: tuple[Tensor, ...]
-    refined: tuple[Tensor, ...]
-    flow: tuple[Tensor, ...]
-    occlusion_mask: Tensor
-
-    def __post_init__(self) -> None:
-        for name in ("registration", "appearance_flow", "refined", "flow"):
-            object.__setattr__(self, name, _as_tuple(getattr(self, name), name))
-        b, _, h, w = check_shape(self.occlusion_mask, "occlusion_mask", ("B", 1, "H", "W"))
-        scales = len(self.registration)
-        for name in ("appearance_flow", "refined", "flow"):
-            if len(getattr(self, name)) != scales:
-                raise ValueError(
-                    f"LightingTerms.{name} has {len(getattr(self, name))} scales but registration has {scales}"
-                )
-        for s in range(scales):
-            for name in ("registration", "appearance_flow", "refined"):
-                check_shape(getattr(self, name)[s], f"{name}[{s}]", (b, 3, h, w))
-            check_shape(self.flow[s], f"flow[{s}]", (b, 2, "h", "w"))
-
-    @property
-    def num_scales(self) -> int:
-        return len(self.registration)
-
-
-@dataclass(frozen=True)
-class ReprojectionTerms:
-    """Depth-network outputs and depth/pose reconstructions for the main loss.
-
-    Attributes:
-        target_pyramid: color(0, s), the un-augmented target at each scale, (B, 3, H/2^s, W/2^s).
-        disparities: d_s, the sigmoid disparity at its native scale-s resolution, (B, 1, H/2^s, W/2^s).
-        reprojected: one entry per source frame f, each one image per scale: Î_f^s, source f
-            warped with the depth from d_s upsampled to full resolution, (B, 3, H, W).
-    """
-
-    target_pyramid: tuple[Tensor, ...]
-    disparities: tuple[Tensor, ...]
-    reprojected: tuple[tuple[Tensor, ...], ...]
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "target_pyramid", _as_tuple(self.target_pyramid, "target_pyramid"))
-        object.__setattr__(self, "disparities", _as_tuple(self.disparities, "disparities"))
-        if isinstance(self.reprojected, Tensor) or len(self.reprojected) == 0:
-            raise TypeError("reprojected must be a non-empty sequence (one per source frame) of per-scale sequences")
-        object.__setattr__(
-            self, "reprojected", tuple(_as_tuple(r, f"reprojected[{i}]") for i, r in enumerate(self.reprojected))
-        )
-        scales = len(self.target_pyramid)
-        if len(self.disparities) != scales:
-            raise ValueError(f"disparities has {len(self.disparities)} scales but target_pyramid has {scales}")
-        b, _, h, w = check_shape(self.target_pyramid[0], "target_pyramid[0]", ("B", 3, "H", "W"))
-        for s in range(scales):
-            _, _, h_s, w_s = check_shape(self.target_pyramid[s], f"target_pyramid[{s}]", (b, 3, "h", "w"))
-            check_shape(self.disparities[s], f"disparities[{s}]", (b, 1, h_s, w_s))
-        for i, per_scale in enumerate(self.reprojected):
-            if len(per_scale) != scales:
-                raise ValueError(f"reprojected[{i}] has {len(per_scale)} scales but target_pyramid has {scales}")
-            for s, image in enumerate(per_scale):
-                check_shape(image, f"reprojected[{i}][{s}]", (b, 3, h, w))
-
-    @property
-    def num_scales(self) -> int:
-        return len(self.target_pyramid)
-
-    @property
-    def num_sources(self) -> int:
-        return len(self.reprojected)
-
-
-@dataclass(frozen=True)
-class MainLossBreakdown:
-    """The main loss L and its terms.
-
-    Every term is its *weighted* contribution averaged over scales, so
-    ``total = reprojection + disparity_smoothness + transform_constraint + transform_smoothness``
-    (the transform terms are ``None`` when the lighting modules are off).
-    """
-
-    total: Tensor
-    per_scale: tuple[Tensor, ...]
-    reprojection: Tensor
-    disparity_smoothness: Tensor
-    transform_constraint: Tensor | None = None
-    transform_smoothness: Tensor | None = None
-
-    def scalars(self, prefix: str = "loss") -> dict[str, float]:
-        """Detached floats for logging, e.g. ``{"loss/total": ..., "loss/scale_0": ...}``."""
-        out = {f"{prefix}/total": float(self.total.detach())}
-        out.update({f"{prefix}/scale_{s}": float(v.detach()) for s, v in enumerate(self.per_scale)})
-        for name in ("reprojection", "disparity_smoothness", "transform_constraint", "transform_smoothness"):
-            value = getattr(self, name)
-            if value is not None:
-                out[f"{prefix}/{name}"] = float(value.detach())
-        return out
-
-
-@dataclass(frozen=True)
-class PositionLossBreakdown:
-    """The optical-flow loss L0 and its weighted terms (``total = registration + flow_smoothness``)."""
-
-    total: Tensor
-    per_scale: tuple[Tensor, ...]
-    registration: Tensor
-    flow_smoothness: Tensor
-
-    def scalars(self, prefix: str = "loss_position") -> dict[str, float]:
-        """Detached floats for logging."""
-        out = {f"{prefix}/total": float(self.total.detach())}
-        out.update({f"{prefix}/scale_{s}": float(v.detach()) for s, v in enumerate(self.per_scale)})
-        out[f"{prefix}/registration"] = float(self.registration.detach())
-        out[f"{prefix}/flow_smoothness"] = float(self.flow_smoothness.detach())
-        return out
-
-
 def _mean(values: Sequence[Tensor]) -> Tensor:
     return torch.stack(list(values)).mean()
 
@@ -500,7 +347,7 @@ def position_loss(
     Returns:
         :class:`PositionLossBreakdown`.
     """
-    pyramid = _as_tuple(target_pyramid, "target_pyramid")
+    pyramid = as_scale_tuple(target_pyramid, "target_pyramid")
     scales = len(pyramid)
     _check_lighting(lighting, scales, None)
     per_scale, reg, fs = [], [], []

@@ -33,7 +33,7 @@ from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
 import dvlora
-from endodac_recipe.checkpointing import load_checkpoint, remove_stale_temporaries, save_checkpoint, save_safetensors
+from endodac_recipe.atomic_files import load_checkpoint, remove_stale_temporaries, save_checkpoint, save_safetensors
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data import build_train_dataset, collate_train, ensure_synthetic_dataset
 from endodac_recipe.data.samples import TrainBatch

@@ -224,7 +224,7 @@ def test_official_layout_loads_strictly(tmp_path: Path, size: str, dim: int, dep
 @pytest.mark.parametrize("size", ["vits", "vitb", "vitl"])
 def test_key_tables_of_every_released_size(size: str) -> None:
     """DepthNet's keys are the official ones; the HF mapping covers the on-disk and v5 tables exactly."""
-    from endodac_recipe.models.checkpoints import _hf_source
+    from endodac_recipe.models.depth_anything_weights import _hf_source
 
     tables = json.loads(KEYS_JSON.read_text())[size]
     with torch.device("meta"):  # shapes only: no memory, no init time

@@ -13,7 +13,7 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
-from endodac_recipe.checkpointing import load_checkpoint
+from endodac_recipe.atomic_files import load_checkpoint
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data.errors import DataError
 from endodac_recipe.system import build_system

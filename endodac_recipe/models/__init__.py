@@ -8,7 +8,7 @@ from endodac_recipe.models.adapters import (
     apply_dvlora,
     parameter_breakdown,
 )
-from endodac_recipe.models.checkpoints import (
+from endodac_recipe.models.depth_anything_weights import (
     CheckpointMismatchError,
     depth_anything_state_dict,
     load_depth_anything,

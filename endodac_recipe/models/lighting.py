@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from endodac_recipe.geometry import check_shape, flow_warp, occlusion_mask_from_flow
-from endodac_recipe.losses import LightingTerms
+from endodac_recipe.loss_terms import LightingTerms
 from endodac_recipe.models.pose_intrinsics import (
     RESNET18_CHANNELS,
     build_resnet18_encoder,
@@ -269,7 +269,7 @@ def compute_lighting_terms(
         occlusion_threshold: occupancy above which a pixel is visible (0.95).
 
     Returns:
-        :class:`~endodac_recipe.losses.LightingTerms`.
+        :class:`~endodac_recipe.loss_terms.LightingTerms`.
     """
     b, _, h, w = check_shape(target, "target", ("B", 3, "H", "W"))
     check_shape(source, "source", (b, 3, h, w))
@@ -325,7 +325,7 @@ def compute_lighting_terms_batched(
         channels_last: run the convolutions on channels-last inputs (see :class:`~endodac_recipe.system.EndoDACSystem`).
 
     Returns:
-        One :class:`~endodac_recipe.losses.LightingTerms` per source frame.
+        One :class:`~endodac_recipe.loss_terms.LightingTerms` per source frame.
     """
     from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
 
