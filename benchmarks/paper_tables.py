@@ -48,12 +48,12 @@ from endodac_recipe.config import TrainConfig  # noqa: E402
 from endodac_recipe.data import ensure_synthetic_dataset, synthetic_domain  # noqa: E402
 from endodac_recipe.data.scared import ScaredDepthEvalDataset  # noqa: E402
 from endodac_recipe.evaluation import evaluate_model, predict_scaled_disparity  # noqa: E402
-from endodac_recipe.exporting import model_of_run  # noqa: E402
 from endodac_recipe.foundation import Foundation, FoundationConfig, build_foundation, zero_shot_summaries  # noqa: E402
+from endodac_recipe.loaded_model import model_of_run  # noqa: E402
 from endodac_recipe.metrics import DepthProtocol  # noqa: E402
 from endodac_recipe.models import load_depth_anything, parameter_breakdown  # noqa: E402
 from endodac_recipe.relative_depth import align_disparity_to_depth  # noqa: E402
-from endodac_recipe.training import train  # noqa: E402
+from endodac_recipe.trainer import train  # noqa: E402
 
 VARIANTS = ("constant", "zero_shot", "full", "lora", "dvlora", "endodac", "endodac_no_lighting",
             "endodac_given_intrinsics")

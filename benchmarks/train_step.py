@@ -1,6 +1,6 @@
 """The full EndoDAC training step, variants timed side by side in one run.
 
-One step is what ``endodac_recipe.training.train`` does per batch: the flow stage (forward, backward,
+One step is what ``endodac_recipe.trainer.Trainer.train_step`` does per batch: the flow stage (forward, backward,
 AdamW step of the optical-flow network) and the main stage (forward, backward, AdamW step of DepthNet
 adapters, Pose-Intrinsics and appearance-flow networks); with ``--lighting off`` variants, the main
 stage only. Random weights and a random batch (speed does not depend on values).
@@ -61,7 +61,7 @@ def _worker(spec: dict) -> None:
     from endodac_recipe.config import quickstart_config
     from endodac_recipe.data.samples import TrainBatch
     from endodac_recipe.system import build_system
-    from endodac_recipe.training import build_optimizers
+    from endodac_recipe.trainer import build_optimizers
 
     if spec["threads"]:
         torch.set_num_threads(spec["threads"])

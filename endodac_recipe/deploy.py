@@ -32,8 +32,10 @@ import torch
 from torch import nn
 
 from endodac_recipe.config import TrainConfig
-from endodac_recipe.exporting import EXPORT_JSON, ExportError, LoadedModel, _load_pose, _read_json
+from endodac_recipe.exports.layout import EXPORT_JSON, read_export_json
+from endodac_recipe.exports.reader import load_pose
 from endodac_recipe.geometry import disp_to_depth
+from endodac_recipe.loaded_model import ExportError, LoadedModel
 from endodac_recipe.models import DepthNet, MultiScaleOutput, dinov2_interpolate_pos_embed
 from endodac_recipe.models.depth_net import PATCH_SIZE
 
@@ -301,7 +303,7 @@ def load_onnx_model(
             f"--runtime onnx needs an export folder with an ONNX model, and {folder} has no {EXPORT_JSON}: "
             f"python -m endodac_recipe.export --run RUN --output DIR --onnx"
         )
-    info = _read_json(folder)
+    info = read_export_json(folder)
     names = list(info["adapters"])
     adapter = adapter or (names[0] if names else None)
     if adapter not in info["adapters"]:
@@ -319,7 +321,7 @@ def load_onnx_model(
         raise ExportError(f"{onnx_path} takes {depth.input_size} frames, but {EXPORT_JSON} says {input_size}.")
     return LoadedModel(
         depth=depth,
-        pose=_load_pose(folder / item["pose"]),
+        pose=load_pose(folder / item["pose"]),
         input_size=input_size,
         min_depth=float(item.get("min_depth", info["min_depth"])),
         max_depth=float(item.get("max_depth", info["max_depth"])),

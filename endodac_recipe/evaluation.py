@@ -27,8 +27,8 @@ from endodac_recipe.data import (
     collate_pose_pairs,
 )
 from endodac_recipe.data.errors import DataError
-from endodac_recipe.exporting import LoadedModel
 from endodac_recipe.geometry import disp_to_depth
+from endodac_recipe.loaded_model import LoadedModel
 from endodac_recipe.metrics import (
     DEPTH_CAPS_MM,
     DepthEvaluation,

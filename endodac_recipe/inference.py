@@ -18,7 +18,7 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from endodac_recipe.evaluation import predict_scaled_disparity
-from endodac_recipe.exporting import LoadedModel
+from endodac_recipe.loaded_model import LoadedModel
 from endodac_recipe.metrics import resize_bilinear
 from endodac_recipe.outputs import (
     SideBySideVideoWriter,

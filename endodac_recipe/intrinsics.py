@@ -31,7 +31,7 @@ def run_intrinsics(
     Returns:
         The four values, or None (with a warning) when the training data cannot be read here.
     """
-    from endodac_recipe.training import build_training_data, resolve_data_path
+    from endodac_recipe.training_data import build_training_data, resolve_data_path
 
     try:
         dataset = build_training_data(config, resolve_data_path(config), augment=False)

@@ -21,7 +21,7 @@ from endodac_recipe.config import quickstart_config
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
 from endodac_recipe.system import build_system
-from endodac_recipe.training import build_optimizers
+from endodac_recipe.trainer import build_optimizers
 
 
 def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0, -1, 1)) -> TrainBatch:

@@ -24,10 +24,10 @@ from endodac_recipe.deploy import (
     load_onnx_model,
     require,
 )
-from endodac_recipe.exporting import ExportError
+from endodac_recipe.exports import ExportError
 from endodac_recipe.geometry import disp_to_depth
 from endodac_recipe.models import EncoderSpec, apply_dvlora, build_depth_net
-from endodac_recipe.training import train
+from endodac_recipe.trainer import train
 from recipe_fixtures import tiny_config, tiny_synthetic
 
 TINY = EncoderSpec("tiny", embed_dim=32, depth=6, num_heads=2, features=8, out_channels=(8, 16, 32, 32))

@@ -16,13 +16,10 @@ from safetensors.torch import load_file
 from endodac_recipe.atomic_files import load_checkpoint
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data.errors import DataError
+from endodac_recipe.run import Run as RunFiles
+from endodac_recipe.run import load_trained_system
 from endodac_recipe.system import build_system
-from endodac_recipe.training import (
-    RunFiles,
-    TrainingDivergedError,
-    load_trained_system,
-    train,
-)
+from endodac_recipe.trainer import TrainingDivergedError, train
 from recipe_fixtures import (
     TINY_SYNTHETIC,
     constant_floor_by_hand,

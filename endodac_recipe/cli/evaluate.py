@@ -43,7 +43,7 @@ def _started_from_random_weights(model: Path) -> bool:
     import json
 
     from endodac_recipe.config import TrainConfig
-    from endodac_recipe.exporting import EXPORT_JSON
+    from endodac_recipe.exports import EXPORT_JSON
 
     if (model / EXPORT_JSON).is_file():
         return json.loads((model / EXPORT_JSON).read_text())["base"].get("weights") is None
@@ -54,8 +54,8 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
     from endodac_recipe.evaluation import evaluate_model
-    from endodac_recipe.exporting import ExportError, load_model
-    from endodac_recipe.training import resolve_data_path
+    from endodac_recipe.exports import ExportError, load_model
+    from endodac_recipe.training_data import resolve_data_path
 
     run = Path(args.run)
     try:

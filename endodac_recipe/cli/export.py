@@ -12,7 +12,6 @@ endoscope over one frozen DepthNet.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
 from pathlib import Path
@@ -50,15 +49,10 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from endodac_recipe.deploy import MissingExtraError
-    from endodac_recipe.exporting import ExportError, export_run, print_sizes
+    from endodac_recipe.exports import ExportError, export_run, print_sizes
+    from endodac_recipe.run import Run
 
     run = Path(args.run)
-    metrics_path = run / "metrics.json"
-    metrics = json.loads(metrics_path.read_text()) if metrics_path.is_file() else None
-    if metrics is not None:
-        md = run / "metrics.md"
-        if md.is_file():
-            metrics["markdown"] = md.read_text()
     command = prog + " " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     try:
         out = export_run(
@@ -67,7 +61,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
             adapter_name=args.adapter_name,
             merge=args.merge,
             include_base=args.include_base,
-            metrics=metrics,
+            evaluation=Run(run).evaluation_text(),
             command=command,
             onnx=args.onnx,
         )

@@ -49,7 +49,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from endodac_recipe.deploy import MissingExtraError, load_onnx_model
-    from endodac_recipe.exporting import ExportError, load_model
+    from endodac_recipe.exports import ExportError, load_model
     from endodac_recipe.inference import InputError, run_inference
 
     output = Path(args.output)

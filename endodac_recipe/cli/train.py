@@ -35,18 +35,23 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False) -> dict[str, Path]:
-    """Train, then (main process only) evaluate and export. Returns the paths it wrote."""
+    """Train, then (main process only) evaluate and export. Returns the paths it wrote.
+
+    Evaluation and export take the networks just trained, in memory, not a reload of the last checkpoint
+    (which holds the same tensors); the model card takes the evaluation report, not the file it wrote.
+    """
     from accelerate import PartialState
 
-    from endodac_recipe.training import RunFiles, train
+    from endodac_recipe.trainer import train
 
     result = train(config, quiet=quiet)
-    files = RunFiles(result.run_dir)
+    trained = result.trained(config)
+    run_folder = trained.run
     written: dict[str, Path] = {
-        "run": files.root,
-        "config": files.config,
-        "checkpoint": files.checkpoint,
-        "tensorboard": files.tensorboard,
+        "run": run_folder.root,
+        "config": run_folder.config,
+        "checkpoint": run_folder.checkpoint,
+        "tensorboard": run_folder.tensorboard,
     }
     if not PartialState().is_main_process:
         return written
@@ -56,37 +61,22 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
     )
     if not config.weights:
         print(RANDOM_WEIGHTS_NOTE)
-    metrics = None
-    if config.evaluate:
-        metrics = _evaluate_after_training(config, files, written, result.system)
+    evaluation = _evaluate_after_training(trained, written) if config.evaluate else None
     if config.export:
-        from endodac_recipe.exporting import export_run, print_sizes
-
-        # The run's own export is regenerated (after --resume too): built aside, then swapped in. A staging
-        # folder left by a killed run is removed first.
-        for stale in files.root.glob(".export-*"):
-            shutil.rmtree(stale, ignore_errors=True)
-        staging = Path(tempfile.mkdtemp(prefix=".export-", dir=files.root))
-        export_run(files.root, staging, merge=False, metrics=metrics, command=command)
-        if files.export.exists():
-            shutil.rmtree(files.export)
-        staging.rename(files.export)
-        written["export"] = files.export
-        print(f"exported the adapter to {written['export']}:")
-        print_sizes(written["export"])
+        _export_after_training(trained, written, evaluation, command)
     print("\nwhere everything went:")
     for name, path in written.items():
         print(f"  {name:12s} {path}")
     return written
 
 
-def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path], system) -> Optional[dict]:
-    import json
-
+def _evaluate_after_training(trained, written: dict[str, Path]) -> Optional[str]:
+    """Evaluate the networks in memory on the run's evaluation data; returns the report's Markdown."""
     from endodac_recipe.evaluation import evaluate_model
-    from endodac_recipe.exporting import model_of_run
-    from endodac_recipe.training import resolve_data_path
+    from endodac_recipe.loaded_model import model_of_run
+    from endodac_recipe.training_data import resolve_data_path
 
+    config, root = trained.config, trained.run.root
     kind = config.eval_data or config.data
     if kind not in ("synthetic", "scared", "hamlyn", "c3vd"):
         print(f"no evaluation: --data {kind} has no ground truth (pass --eval-data scared|hamlyn|c3vd|synthetic).")
@@ -98,20 +88,39 @@ def _evaluate_after_training(config: TrainConfig, files, written: dict[str, Path
     else:
         print(f"no evaluation: --eval-data {kind} needs --eval-data-path.")
         return None
-    # The networks just trained, not a reload from disk (the last checkpoint holds the same tensors).
     report = evaluate_model(
-        model_of_run(system, config, files.root),
+        model_of_run(trained.system, config, root),
         kind,
         path,
-        files.root,
-        label=files.root.name,
-        meta={"run": str(files.root)},
+        root,
+        label=root.name,
+        meta={"run": str(root)},
         notes=() if config.weights else (RANDOM_WEIGHTS_NOTE,),
     )
     print(report.markdown)
     written["metrics"] = report.json_path
     written["metrics_md"] = report.markdown_path
-    return {**json.loads(report.json_path.read_text()), "markdown": report.markdown}
+    return report.markdown
+
+
+def _export_after_training(
+    trained, written: dict[str, Path], evaluation: Optional[str], command: Optional[str]
+) -> None:
+    """The run's own export, regenerated (after --resume too): built aside, then swapped in."""
+    from endodac_recipe.exports import export_run, print_sizes
+
+    run_folder = trained.run
+    # A staging folder left by a killed run is removed first.
+    for stale in run_folder.root.glob(".export-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+    staging = Path(tempfile.mkdtemp(prefix=".export-", dir=run_folder.root))
+    export_run(trained, staging, merge=False, evaluation=evaluation, command=command)
+    if run_folder.export.exists():
+        shutil.rmtree(run_folder.export)
+    staging.rename(run_folder.export)
+    written["export"] = run_folder.export
+    print(f"exported the adapter to {written['export']}:")
+    print_sizes(written["export"])
 
 
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
@@ -122,7 +131,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     command = prog + " " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    from endodac_recipe.training import TrainingDivergedError
+    from endodac_recipe.trainer import TrainingDivergedError
 
     try:
         run(config, command=command)

@@ -1,0 +1,207 @@
+"""Writing an export folder from a trained run (the layout: :mod:`endodac_recipe.exports.layout`)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import peft
+from torch import nn
+
+from endodac_recipe.atomic_files import save_safetensors
+from endodac_recipe.config import TrainConfig
+from endodac_recipe.exports.layout import (
+    EXPORT_FORMAT,
+    EXPORT_JSON,
+    depth_net_description,
+    read_export_json,
+    weights_digest,
+)
+from endodac_recipe.exports.model_card import model_card
+from endodac_recipe.intrinsics import run_intrinsics
+from endodac_recipe.loaded_model import ExportError
+from endodac_recipe.models import DepthNet, load_depth_anything
+from endodac_recipe.run import Run, TrainedRun
+
+
+def export_run(
+    run: Path | str | TrainedRun,
+    output_dir: Path | str,
+    *,
+    adapter_name: str = "default",
+    merge: bool = False,
+    include_base: bool = False,
+    evaluation: Optional[str] = None,
+    command: Optional[str] = None,
+    onnx: bool = False,
+) -> Path:
+    """Export a training run (layout: :mod:`endodac_recipe.exports.layout`). Returns the export folder.
+
+    Args:
+        run: a run folder (its last checkpoint is loaded), or a :class:`~endodac_recipe.run.TrainedRun` whose
+            networks are in memory (right after training).
+        evaluation: the run's evaluation (Markdown) for the model card.
+        onnx: (implies ``merge``) also write ``onnx/<name>/depth_net.onnx`` (see :mod:`endodac_recipe.deploy`).
+
+    Raises:
+        ExportError: the folder already holds an export of another DepthNet (architecture or base
+            weights), or already has an adapter of that name.
+        MissingExtraError: ``onnx=True`` without onnx / onnxruntime installed.
+    """
+    if onnx:
+        from endodac_recipe.deploy import require_extra
+
+        require_extra()  # before any file is written
+        merge = True
+    trained = run if isinstance(run, TrainedRun) else Run(Path(run)).load()[0]
+    system, config = trained.system, trained.config
+    out = Path(output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    info = _folder_info(trained, out, adapter_name, include_base)
+    info["adapters"][adapter_name] = _write_adapter(trained, out, adapter_name)
+    if merge:
+        merged = _merged_depth_net(system.depth)
+        path = out / "merged" / f"{adapter_name}.safetensors"
+        save_safetensors(path, merged.state_dict(), metadata={"format": "endodac-merged-depthnet"})
+        info["merged"][adapter_name] = {
+            "path": f"merged/{adapter_name}.safetensors",
+            "conv_neck": _neck_description(system.depth, config),
+        }
+    if onnx:
+        from endodac_recipe.deploy import export_adapter_onnx
+
+        info["onnx"][adapter_name] = export_adapter_onnx(merged, out, adapter_name, config, trained.run.root)
+    (out / EXPORT_JSON).write_text(json.dumps(info, indent=2))
+    (out / "README.md").write_text(model_card(info, config, evaluation, command))
+    return out
+
+
+def _folder_info(trained: TrainedRun, out: Path, adapter_name: str, include_base: bool) -> dict[str, Any]:
+    """``endodac_export.json`` before this adapter: the folder's own, checked to share this run's frozen DepthNet."""
+    config = trained.config
+    description = depth_net_description(_base_of(trained.system.depth))
+    digest = _base_identity(trained.run, config)
+    existing = read_export_json(out) if (out / EXPORT_JSON).is_file() else None
+    if existing is not None:
+        if existing["depth_net"] != description or existing["base"].get("sha256") != digest:
+            raise ExportError(
+                f"{out} holds an export of another DepthNet (architecture or base weights differ); adapters can "
+                "only share a folder when they adapt the same frozen model. Choose another --output."
+            )
+        if adapter_name in existing["adapters"]:
+            raise ExportError(f"{out} already has an adapter named {adapter_name!r}; pass another --adapter-name.")
+    info: dict[str, Any] = {
+        "format": EXPORT_FORMAT,
+        "depth_net": description,
+        "base": _export_base(trained.run, config, out, include_base, digest),
+        "input_size": [config.height, config.width],
+        "min_depth": config.min_depth,
+        "max_depth": config.max_depth,
+        "adapters": {},
+        "merged": {},
+        "onnx": {},
+    }
+    if existing is not None:
+        info["adapters"], info["merged"] = existing["adapters"], existing["merged"]
+        info["onnx"] = existing.get("onnx", {})
+    return info
+
+
+def _write_adapter(trained: TrainedRun, out: Path, adapter_name: str) -> dict[str, Any]:
+    """Write the adapter (PEFT format, or the whole fine-tuned DepthNet) and the Pose-Intrinsics net; its entry."""
+    system, config = trained.system, trained.config
+    folder = out / "adapters" / adapter_name
+    folder.mkdir(parents=True, exist_ok=True)
+    if config.adapter == "full":
+        save_safetensors(folder / "depth_net.safetensors", system.depth.state_dict())
+    else:
+        system.depth.save_pretrained(str(folder), selected_adapters=["default"])
+        if adapter_name != "default":
+            _flatten_named(folder, "default")
+    save_safetensors(folder / "pose_intrinsics.safetensors", system.pose.state_dict())
+    return {
+        "kind": config.adapter,
+        "path": f"adapters/{adapter_name}",
+        "pose": f"adapters/{adapter_name}/pose_intrinsics.safetensors",
+        "intrinsics": run_intrinsics(system.pose, config),
+        "input_size": [config.height, config.width],
+        "min_depth": config.min_depth,
+        "max_depth": config.max_depth,
+        "run": str(trained.run.root),
+        "step": trained.step,
+        "data": config.data,
+        "lighting": config.lighting,
+        "intrinsics_mode": config.intrinsics,
+    }
+
+
+def _flatten_named(folder: Path, name: str) -> None:
+    # PEFT writes non-default adapters into <dir>/<name>/; an export keeps one adapter per folder.
+    nested = folder / name
+    if nested.is_dir():
+        for item in nested.iterdir():
+            shutil.move(str(item), folder / item.name)
+        nested.rmdir()
+
+
+def _base_of(depth: nn.Module) -> DepthNet:
+    net = depth.get_base_model() if isinstance(depth, peft.PeftModel) else depth
+    if not isinstance(net, DepthNet):
+        raise ExportError(f"expected a DepthNet, got {type(net).__name__}")
+    return net
+
+
+def _base_identity(run: Run, config: TrainConfig) -> str:
+    """What identifies the frozen DepthNet of a run: the digest of its saved random base or of its weights."""
+    return weights_digest(run.base_weights if run.base_weights.is_file() else Path(config.weights))
+
+
+def _export_base(run: Run, config: TrainConfig, out: Path, include_base: bool, digest: str) -> dict[str, Any]:
+    """Write (or refer to) the frozen DepthNet; an existing export's base was checked to be the same one."""
+    target = out / "base" / "depth_net.safetensors"
+    if run.base_weights.is_file():
+        if not target.exists():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(run.base_weights, target)
+        return {"file": "base/depth_net.safetensors", "sha256": digest, "weights": None}
+    weights = Path(config.weights)
+    if include_base:
+        if not target.exists():
+            net = load_depth_anything(weights, version=config.version, vit_size=(config.vit_height, config.vit_width))
+            save_safetensors(target, net.state_dict())
+        return {
+            "file": "base/depth_net.safetensors",
+            "sha256": digest,
+            "weights": str(weights),
+            "version": config.version,
+        }
+    return {"file": None, "sha256": digest, "weights": str(weights.resolve()), "version": config.version}
+
+
+def _neck_description(depth: nn.Module, config: TrainConfig) -> Optional[dict[str, Any]]:
+    if config.adapter == "full" or not isinstance(depth, peft.PeftModel):
+        return None
+    cfg = depth.peft_config["default"]
+    return {
+        "conv_neck_layers": list(cfg.conv_neck_layers or []),
+        "conv_neck_ratio": cfg.conv_neck_ratio,
+        "conv_neck_kernel_size": cfg.conv_neck_kernel_size,
+    }
+
+
+def _merged_depth_net(depth: nn.Module) -> DepthNet:
+    import copy
+
+    if isinstance(depth, peft.PeftModel):
+        return copy.deepcopy(depth).merge_and_unload()
+    return depth
+
+
+def print_sizes(folder: Path | str, stream=sys.stdout) -> None:
+    """Print the size of every file of an export."""
+    folder = Path(folder)
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        print(f"  {path.relative_to(folder)}  {path.stat().st_size / 1e6:9.2f} MB", file=stream)

@@ -1,0 +1,78 @@
+"""The data of a training run: where it is (the synthetic default generated on first use), its samples, its order."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import Sampler
+
+from endodac_recipe.config import TrainConfig
+from endodac_recipe.data import build_train_dataset, ensure_synthetic_dataset
+from endodac_recipe.data.frames import TrainFrameDataset
+
+
+class EpochSampler(Sampler[int]):
+    """A shuffled order that is a function of (seed, epoch) only, so an interrupted epoch can be replayed."""
+
+    def __init__(self, size: int, seed: int) -> None:
+        self.size, self.seed, self.epoch = size, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __iter__(self) -> Iterator[int]:
+        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        return iter(torch.randperm(self.size, generator=generator).tolist())
+
+    def __len__(self) -> int:
+        return self.size
+
+
+def resolve_data_path(config: TrainConfig) -> Path:
+    """The training data root; the synthetic default is generated on first use."""
+    if config.data == "synthetic":
+        from endodac_recipe.data.synthetic import MARKER, SyntheticConfig
+
+        root = Path(config.data_path) if config.data_path else None
+        if root is not None and not config.synthetic_frames and (root / MARKER).is_file():
+            return root  # a complete synthetic data set, whatever its generator config
+        synthetic = SyntheticConfig(num_frames=config.synthetic_frames) if config.synthetic_frames else None
+        # Without --data-path every generator config has its own cache folder (synthetic_cache_root).
+        return ensure_synthetic_dataset(root, synthetic)
+    if not config.data_path:
+        raise ValueError(f"--data {config.data} needs --data-path (the data root, video file or frame folder).")
+    path = Path(config.data_path)
+    if not path.exists():
+        raise FileNotFoundError(f"--data-path {path} does not exist.")
+    return path
+
+
+def build_training_data(config: TrainConfig, data_path: Path, augment: bool = True) -> TrainFrameDataset:
+    """The run's training samples; refuses data that cannot train with these options (K, batch size)."""
+    intrinsics = None
+    if config.camera_intrinsics is not None:
+        fx, fy, cx, cy = config.camera_intrinsics
+        intrinsics = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)
+    dataset = build_train_dataset(
+        config.data,
+        data_path,
+        height=config.height,
+        width=config.width,
+        frame_ids=tuple(config.frame_ids),
+        split=config.split,
+        augment=augment,
+        intrinsics=intrinsics,
+        skip_bad=config.skip_bad,
+        seed=config.seed,
+    )
+    if config.intrinsics == "given" and not dataset.intrinsics_known:
+        raise ValueError(
+            f"--intrinsics given, but the {config.data} data at {data_path} has no known intrinsics: pass "
+            "--camera-intrinsics FX FY CX CY (normalised), or --intrinsics learn."
+        )
+    if len(dataset) < config.batch_size:
+        raise ValueError(f"the training data has {len(dataset)} samples, fewer than --batch-size {config.batch_size}.")
+    return dataset
