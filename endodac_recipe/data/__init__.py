@@ -39,12 +39,11 @@ from .scared import (
     ScaredDepthEvalDataset,
     ScaredPosePairDataset,
     SplitLine,
-    export_gt_depths,
-    export_gt_poses,
     read_camera_pose,
     read_split_file,
     relative_pose,
 )
+from .scared_ground_truth import export_gt_depths, export_gt_poses
 from .scared_raw import PrepareReport, prepare_scared
 from .synthetic import (
     SCENE_STYLES,

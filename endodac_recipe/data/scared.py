@@ -16,7 +16,6 @@ A split line's ``frame_index`` is the 1-based RGB frame; its ground truth is ``f
 from __future__ import annotations
 
 import json
-import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,8 +36,6 @@ __all__ = [
     "ScaredPosePairDataset",
     "SplitLine",
     "build_scared_train_dataset",
-    "export_gt_depths",
-    "export_gt_poses",
     "find_split_file",
     "frame_data_path",
     "image_path",
@@ -471,70 +468,3 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
             pose_gt=torch.from_numpy(self.poses_gt[i].copy()),
             name=f"{line.folder} {k}",
         )
-
-
-def _write_npz_streaming(path: Path, shape: tuple[int, ...], chunks, compress: bool = True) -> None:
-    # np.savez_compressed needs the whole (N, H, W) array in memory (2.9 GB for SCARED); write the
-    # .npy member of the zip chunk by chunk instead. np.load reads the result as usual.
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    # Level 1: float depth barely compresses further, and level 6 is several times slower.
-    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    with zipfile.ZipFile(tmp, "w", compression=method, compresslevel=1 if compress else None, allowZip64=True) as zf:
-        with zf.open("data.npy", "w", force_zip64=True) as f:
-            descr = np.lib.format.dtype_to_descr(np.dtype(np.float32))
-            header = {"descr": descr, "fortran_order": False, "shape": shape}
-            np.lib.format.write_array_header_2_0(f, header)
-            for chunk in chunks:
-                f.write(np.ascontiguousarray(chunk, dtype=np.float32).tobytes())
-    tmp.replace(path)
-
-
-def export_gt_depths(
-    root: Path | str,
-    *,
-    split: str = "test",
-    splits_dir: Path | str | None = None,
-    output: Path | str | None = None,
-    compress: bool = True,
-) -> Path:
-    """Write ``gt_depths.npz`` (key ``"data"``, (N, H0, W0) float32 mm) in split-file order (``export_gt_depth.py``).
-
-    Default output: next to the split file. ``compress=False`` stores the array (as ``np.savez``);
-    both read back with ``np.load(path)["data"]``.
-    """
-    dataset = ScaredDepthEvalDataset(root, height=1, width=1, split=split, splits_dir=splits_dir)
-    first = dataset.depth(0)
-    output = Path(output) if output is not None else dataset.split_file.parent / "gt_depths.npz"
-
-    def chunks():
-        yield first
-        for i in range(1, len(dataset)):
-            depth = dataset.depth(i)
-            if depth.shape != first.shape:
-                raise DataError(
-                    f"{dataset.lines[i].source}: ground truth is {depth.shape} but the first one is {first.shape}; "
-                    "gt_depths.npz needs one size."
-                )
-            yield depth
-
-    _write_npz_streaming(output, (len(dataset), *first.shape), chunks(), compress=compress)
-    return output
-
-
-def export_gt_poses(
-    root: Path | str,
-    *,
-    sequence: str = "sequence1",
-    splits_dir: Path | str | None = None,
-    output: Path | str | None = None,
-) -> Path:
-    """Write ``gt_poses_<sequence>.npz`` (key ``"data"``, (N, 4, 4) float32, T_k = P_{k+1} P_k^-1, mm).
-
-    Default output: next to the split file (EndoDAC keeps it in ``splits/endovis/curve/``).
-    """
-    dataset = ScaredPosePairDataset(root, height=1, width=1, sequence=sequence, splits_dir=splits_dir)
-    output = Path(output) if output is not None else dataset.split_file.parent / f"gt_poses_{sequence}.npz"
-    output.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(output, data=dataset.poses_gt)
-    return output

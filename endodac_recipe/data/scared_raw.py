@@ -28,13 +28,12 @@ from .errors import DataError, DataWarning
 from .frames import FileIndex
 from .scared import (
     SPLIT_FILE_NAMES,
-    export_gt_depths,
-    export_gt_poses,
     image_path,
     read_split_file,
     scene_points_path,
     write_split_file,
 )
+from .scared_ground_truth import export_gt_depths, export_gt_poses
 
 __all__ = ["PrepareReport", "RawKeyframe", "extract_left_frames", "find_raw_keyframes", "prepare_scared"]
 

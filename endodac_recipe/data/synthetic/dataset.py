@@ -22,13 +22,12 @@ from PIL import Image
 from ..errors import DataError
 from ..scared import (
     SPLIT_FILE_NAMES,
-    export_gt_depths,
-    export_gt_poses,
     frame_data_path,
     image_path,
     scene_points_path,
     write_split_file,
 )
+from ..scared_ground_truth import export_gt_depths, export_gt_poses
 from .configs import SyntheticConfig
 from .scene import SyntheticScene
 
