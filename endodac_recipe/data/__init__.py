@@ -20,6 +20,7 @@ from .c3vd import C3VD_CROP_BOX, C3VD_DEPTH_CAP_MM, C3VD_DEPTH_SCALE_MM, C3VDDep
 from .errors import DataError, DataWarning
 from .frames import FrameRecord, TrainFrameDataset
 from .hamlyn import HAMLYN_CROP_BOX, HAMLYN_DEPTH_CAP_MM, HamlynDepthEvalDataset
+from .options import TrainDataOptions
 from .samples import (
     SCARED_NORMALIZED_K,
     DepthEvalBatch,
@@ -101,6 +102,7 @@ __all__ = [
     "SyntheticScene",
     "TextureConfig",
     "TrainBatch",
+    "TrainDataOptions",
     "TrainFrameDataset",
     "TrainSample",
     "TrajectoryConfig",

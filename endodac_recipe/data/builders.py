@@ -13,6 +13,7 @@ from .c3vd import C3VDDepthEvalDataset
 from .errors import DataError
 from .frames import TrainFrameDataset
 from .hamlyn import HamlynDepthEvalDataset
+from .options import TrainDataOptions
 from .samples import DepthEvalSample
 from .scared import ScaredDepthEvalDataset, ScaredPosePairDataset, build_scared_train_dataset
 from .video import build_folder_train_dataset, build_video_train_dataset
@@ -80,7 +81,7 @@ def build_train_dataset(
         DataError: missing or bad files, naming the file (and split line).
     """
     _check_kind(kind, TRAIN_KINDS, "training")
-    common = dict(
+    options = TrainDataOptions(
         height=height,
         width=width,
         frame_ids=frame_ids,
@@ -95,11 +96,11 @@ def build_train_dataset(
     if kind in ("synthetic", "scared"):
         _require_root(kind, path)
         return build_scared_train_dataset(
-            path, split=split, splits_dir=splits_dir, intrinsics_from_frame_data=kind == "synthetic", **common
+            path, options, split=split, splits_dir=splits_dir, intrinsics_from_frame_data=kind == "synthetic"
         )
     if kind == "video":
-        return build_video_train_dataset(path, cache_dir=cache_dir, **common)
-    return build_folder_train_dataset(path, **common)
+        return build_video_train_dataset(path, options, cache_dir=cache_dir)
+    return build_folder_train_dataset(path, options)
 
 
 def _require_root(kind: str, path: Path | str) -> None:

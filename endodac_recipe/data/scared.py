@@ -25,8 +25,9 @@ import torch
 from torch.utils.data import Dataset
 
 from .errors import DataError, raise_or_warn_problems
-from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple, validate_frame_ids
+from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple
 from .images import image_size, load_rgb, pil_to_tensor, read_scene_points_depth, resize_lanczos
+from .options import TrainDataOptions
 from .samples import SCARED_NORMALIZED_K, DepthEvalSample, PosePairSample, as_normalized_K
 
 __all__ = [
@@ -240,18 +241,9 @@ def _eval_K(root: Path, line: SplitLine, from_frame_data: bool) -> np.ndarray:
 
 def build_scared_train_dataset(
     root: Path | str,
+    options: TrainDataOptions,
     *,
-    height: int,
-    width: int,
-    frame_ids: Sequence[int] = (0, -1, 1),
     split: str = "train",
-    num_scales: int = 4,
-    augment: bool = True,
-    intrinsics: np.ndarray | None = None,
-    stride: int = 1,
-    crop: Sequence[int] | None = None,
-    skip_bad: bool = False,
-    seed: int | None = None,
     splits_dir: Path | str | None = None,
     intrinsics_from_frame_data: bool = False,
 ) -> TrainFrameDataset:
@@ -264,9 +256,8 @@ def build_scared_train_dataset(
     Raises:
         DataError: a split line names a frame (or neighbour) that does not exist, naming file and line.
     """
-    ids = validate_frame_ids(frame_ids)
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}.")
+    ids = options.checked_frame_ids()
+    stride, intrinsics = options.stride, options.intrinsics
     root, split_file, lines = _open_split(root, split, splits_dir)
     fixed_K = as_normalized_K(intrinsics) if intrinsics is not None else SCARED_NORMALIZED_K
     index = FileIndex()
@@ -304,21 +295,14 @@ def build_scared_train_dataset(
         problems,
         total=len(lines),
         what=f"split {split_file}",
-        skip_bad=skip_bad,
+        skip_bad=options.skip_bad,
         fix="Fix the split file or restore the missing files.",
     )
     shared = {r.normalized_K for r in records}
-    return TrainFrameDataset(
+    return options.dataset(
         records,
-        height=height,
-        width=width,
-        frame_ids=ids,
-        num_scales=num_scales,
-        augment=augment,
-        crop=crop,
+        ids,
         intrinsics_known=True,
-        skip_bad=skip_bad,
-        seed=seed,
         depth_cap_mm=SCARED_DEPTH_CAP_MM,
         normalized_K=np.asarray(next(iter(shared)), dtype=np.float32).reshape(4, 4) if len(shared) == 1 else None,
         description=f"split {split_file}",

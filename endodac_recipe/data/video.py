@@ -17,11 +17,10 @@ import shutil
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 from .errors import DataError, raise_or_warn_problems
-from .frames import FrameRecord, TrainFrameDataset, k_tuple, validate_frame_ids
+from .frames import FrameRecord, TrainFrameDataset, k_tuple
 from .images import IMAGE_EXTENSIONS, image_size
+from .options import TrainDataOptions
 from .samples import SCARED_NORMALIZED_K, as_normalized_K
 
 __all__ = [
@@ -183,97 +182,38 @@ def _sequence_records(
 
 
 def _build(
-    sequences: Sequence[tuple[str, list[Path], str]],
-    *,
-    what: str,
-    height: int,
-    width: int,
-    frame_ids: Sequence[int],
-    num_scales: int,
-    augment: bool,
-    intrinsics: np.ndarray | None,
-    stride: int,
-    crop: Sequence[int] | None,
-    skip_bad: bool,
-    seed: int | None,
+    sequences: Sequence[tuple[str, list[Path], str]], options: TrainDataOptions, *, what: str
 ) -> TrainFrameDataset:
-    ids = validate_frame_ids(frame_ids)
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}.")
-    known = intrinsics is not None
-    k = as_normalized_K(intrinsics) if known else SCARED_NORMALIZED_K
-    records, problems, size, total = _sequence_records(sequences, ids, stride, k_tuple(k))
+    ids = options.checked_frame_ids()
+    known = options.intrinsics is not None
+    k = as_normalized_K(options.intrinsics) if known else SCARED_NORMALIZED_K
+    records, problems, size, total = _sequence_records(sequences, ids, options.stride, k_tuple(k))
     raise_or_warn_problems(
-        problems, total=max(total, 1), what=what, skip_bad=skip_bad, fix="Fix or remove these files."
+        problems, total=max(total, 1), what=what, skip_bad=options.skip_bad, fix="Fix or remove these files."
     )
     if not records:
-        raise DataError(f"{what}: no usable samples (frame_ids {ids}, stride {stride}).")
-    return TrainFrameDataset(
+        raise DataError(f"{what}: no usable samples (frame_ids {ids}, stride {options.stride}).")
+    return options.dataset(
         records,
-        height=height,
-        width=width,
-        frame_ids=ids,
-        num_scales=num_scales,
-        augment=augment,
-        crop=crop,
+        ids,
         intrinsics_known=known,
         native_size=size,
-        skip_bad=skip_bad,
-        seed=seed,
         normalized_K=k if known else None,
         description=what,
     )
 
 
-def build_folder_train_dataset(
-    path: Path | str,
-    *,
-    height: int,
-    width: int,
-    frame_ids: Sequence[int] = (0, -1, 1),
-    num_scales: int = 4,
-    augment: bool = True,
-    intrinsics: np.ndarray | None = None,
-    stride: int = 1,
-    crop: Sequence[int] | None = None,
-    skip_bad: bool = False,
-    seed: int | None = None,
-) -> TrainFrameDataset:
+def build_folder_train_dataset(path: Path | str, options: TrainDataOptions) -> TrainFrameDataset:
     """Training samples from a folder of frames (or a folder of such folders), see the module doc.
 
     ``intrinsics`` are normalised to the *uncropped* frame; a crop re-normalises them.
     """
     sequences = [(name, frames, f"frame folder {frames[0].parent}") for name, frames in discover_frame_sequences(path)]
-    return _build(
-        sequences,
-        what=f"frame folder {path}",
-        height=height,
-        width=width,
-        frame_ids=frame_ids,
-        num_scales=num_scales,
-        augment=augment,
-        intrinsics=intrinsics,
-        stride=stride,
-        crop=crop,
-        skip_bad=skip_bad,
-        seed=seed,
-    )
+    return _build(sequences, options, what=f"frame folder {path}")
 
 
 def build_video_train_dataset(
-    path: Path | str,
-    *,
-    height: int,
-    width: int,
-    frame_ids: Sequence[int] = (0, -1, 1),
-    num_scales: int = 4,
-    augment: bool = True,
-    intrinsics: np.ndarray | None = None,
-    stride: int = 1,
-    crop: Sequence[int] | None = None,
-    skip_bad: bool = False,
-    seed: int | None = None,
-    cache_dir: Path | str | None = None,
+    path: Path | str, options: TrainDataOptions, *, cache_dir: Path | str | None = None
 ) -> TrainFrameDataset:
     """Training samples from a video file, or every video file in a folder (one sequence each)."""
     path = Path(path)
@@ -289,17 +229,4 @@ def build_video_train_dataset(
     else:
         raise DataError(f"video {path} does not exist.")
     sequences = [(v.stem, decode_video_frames(v, cache_dir), f"video {v}") for v in videos]
-    return _build(
-        sequences,
-        what=f"video {path}",
-        height=height,
-        width=width,
-        frame_ids=frame_ids,
-        num_scales=num_scales,
-        augment=augment,
-        intrinsics=intrinsics,
-        stride=stride,
-        crop=crop,
-        skip_bad=skip_bad,
-        seed=seed,
-    )
+    return _build(sequences, options, what=f"video {path}")
