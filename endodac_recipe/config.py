@@ -14,8 +14,11 @@ from typing import Any, Literal, Optional, get_args, get_origin, get_type_hints
 
 import yaml
 
+from endodac_recipe.data_kinds import TRAIN_KINDS
+
 DataKind = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
-TRAIN_DATA: tuple[str, ...] = ("synthetic", "scared", "video", "folder")
+#: The kinds ``--data`` may train on (the registry: :mod:`endodac_recipe.data_kinds`).
+TRAIN_DATA: tuple[str, ...] = TRAIN_KINDS
 #: Patch size of the DINOv2 ViT, and the factor the decoder pyramid needs (4 scales, ResNet strides).
 PATCH, PYRAMID = 14, 32
 #: What the training summary and every depth report say of a run without --weights.

@@ -27,10 +27,10 @@ from endodac_recipe.data import (
     collate_pose_pairs,
 )
 from endodac_recipe.data.errors import DataError
+from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS, POSE_EVAL_KINDS, SCARED_INTRINSICS, data_kind
 from endodac_recipe.geometry import disp_to_depth
 from endodac_recipe.loaded_model import LoadedModel
 from endodac_recipe.metrics import (
-    DEPTH_CAPS_MM,
     DepthEvaluation,
     DepthProtocol,
     DepthSummary,
@@ -44,8 +44,8 @@ from endodac_recipe.metrics import (
     write_report,
 )
 
-DEPTH_EVAL_DATA = ("synthetic", "scared", "hamlyn", "c3vd")
-POSE_EVAL_DATA = ("synthetic", "scared")
+#: The kinds with depth / pose ground truth (the registry: :mod:`endodac_recipe.data_kinds`).
+DEPTH_EVAL_DATA, POSE_EVAL_DATA = DEPTH_EVAL_KINDS, POSE_EVAL_KINDS
 
 
 @dataclass
@@ -72,10 +72,8 @@ def evaluate_depth(
     """Depth metrics on one data set with its published caps (synthetic: SCARED's)."""
     height, width = model.input_size
     dataset = build_depth_eval_dataset(kind, path, height=height, width=width, split=split)
-    if kind in DEPTH_CAPS_MM:
-        protocol = DepthProtocol.for_dataset(kind, split)
-    else:  # synthetic: the caps its data set states (SCARED's)
-        protocol = DepthProtocol(kind, split, *dataset.depth_cap_mm)
+    # The kind's caps: the published ones, or for the synthetic data SCARED's (which its data set states too).
+    protocol = DepthProtocol(kind, split, *data_kind(kind).depth_cap_mm)
     evaluation = DepthEvaluation(protocol)
     loader = DataLoader(dataset, batch_size=batch_size, collate_fn=collate_depth_eval)
     for batch in tqdm(loader, desc=f"depth {kind}/{split}", disable=quiet):
@@ -153,7 +151,7 @@ def evaluate_model(
             poses.append(result)
             all_k.append(ks)
         if all_k:
-            reference = known if known is not None else (0.82, 1.02, 0.5, 0.5)
+            reference = known if known is not None else SCARED_INTRINSICS
             intrinsics = summarise_intrinsics(np.concatenate(all_k), reference=tuple(float(v) for v in reference))
     results = EvaluationResults(
         depth=(depth,), pose=tuple(poses), intrinsics=intrinsics, label=label, meta=dict(meta or {}), notes=tuple(notes)

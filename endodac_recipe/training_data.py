@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Optional
 
 import numpy as np
 import torch
@@ -76,3 +76,20 @@ def build_training_data(config: TrainConfig, data_path: Path, augment: bool = Tr
     if len(dataset) < config.batch_size:
         raise ValueError(f"the training data has {len(dataset)} samples, fewer than --batch-size {config.batch_size}.")
     return dataset
+
+
+def evaluation_kind(config: TrainConfig) -> str:
+    """The data a run is evaluated on by default: ``--eval-data``, else its training data."""
+    return config.eval_data or config.data
+
+
+def evaluation_data_path(config: TrainConfig, kind: str) -> Optional[Path]:
+    """Where the run's ``kind`` data is: ``--eval-data-path`` for its evaluation data, its training data's root.
+
+    None when the run does not say (another kind than it trained or was set to evaluate on).
+    """
+    if config.eval_data_path and kind == evaluation_kind(config):
+        return Path(config.eval_data_path)
+    if kind == config.data:
+        return resolve_data_path(config)
+    return None

@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS
+
 #: How the command is called when run as a module (``endodac evaluate`` passes its own name).
 PROG = "python -m endodac_recipe.evaluate"
 
@@ -27,7 +29,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument("--run", required=True, help="Training run directory, or an export folder.")
     parser.add_argument(
         "--data",
-        choices=["synthetic", "scared", "hamlyn", "c3vd"],
+        choices=DEPTH_EVAL_KINDS,
         help="Evaluation data (default: the run's training data).",
     )
     parser.add_argument("--data-path", help="Root of the evaluation data (default: the run's).")
@@ -55,7 +57,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
     from endodac_recipe.evaluation import evaluate_model
     from endodac_recipe.exports import ExportError, load_model
-    from endodac_recipe.training_data import resolve_data_path
+    from endodac_recipe.training_data import evaluation_data_path, evaluation_kind
 
     run = Path(args.run)
     try:
@@ -66,12 +68,8 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
             if not config_file.is_file():
                 raise ValueError(f"{run} is not a training run: pass --data and --data-path.")
             config = TrainConfig.from_yaml(config_file)
-            kind = kind or (config.eval_data or config.data)
-            if path is None:
-                if config.eval_data_path and kind == (config.eval_data or config.data):
-                    path = config.eval_data_path
-                elif kind == config.data:
-                    path = str(resolve_data_path(config))
+            kind = kind or evaluation_kind(config)
+            path = path if path is not None else evaluation_data_path(config, kind)
             if path is None:
                 raise ValueError(f"--data {kind}: pass --data-path.")
         notes = (RANDOM_WEIGHTS_NOTE,) if _started_from_random_weights(run) else ()

@@ -72,20 +72,18 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
 
 def _evaluate_after_training(trained, written: dict[str, Path]) -> Optional[str]:
     """Evaluate the networks in memory on the run's evaluation data; returns the report's Markdown."""
+    from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS
     from endodac_recipe.evaluation import evaluate_model
     from endodac_recipe.loaded_model import model_of_run
-    from endodac_recipe.training_data import resolve_data_path
+    from endodac_recipe.training_data import evaluation_data_path, evaluation_kind
 
     config, root = trained.config, trained.run.root
-    kind = config.eval_data or config.data
-    if kind not in ("synthetic", "scared", "hamlyn", "c3vd"):
-        print(f"no evaluation: --data {kind} has no ground truth (pass --eval-data scared|hamlyn|c3vd|synthetic).")
+    kind = evaluation_kind(config)
+    if kind not in DEPTH_EVAL_KINDS:
+        print(f"no evaluation: --data {kind} has no ground truth (pass --eval-data {'|'.join(DEPTH_EVAL_KINDS)}).")
         return None
-    if config.eval_data_path:
-        path = Path(config.eval_data_path)
-    elif kind == config.data:
-        path = resolve_data_path(config)
-    else:
+    path = evaluation_data_path(config, kind)
+    if path is None:
         print(f"no evaluation: --eval-data {kind} needs --eval-data-path.")
         return None
     report = evaluate_model(

@@ -9,6 +9,8 @@ import numpy as np
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS, POSE_EVAL_KINDS, TRAIN_KINDS
+
 from .c3vd import C3VDDepthEvalDataset
 from .errors import DataError
 from .frames import TrainFrameDataset
@@ -26,10 +28,6 @@ __all__ = [
     "build_pose_eval_dataset",
     "build_train_dataset",
 ]
-
-TRAIN_KINDS: tuple[str, ...] = ("synthetic", "scared", "video", "folder")
-DEPTH_EVAL_KINDS: tuple[str, ...] = ("synthetic", "scared", "hamlyn", "c3vd")
-POSE_EVAL_KINDS: tuple[str, ...] = ("synthetic", "scared")
 
 
 def _check_kind(kind: str, allowed: tuple[str, ...], what: str) -> None:

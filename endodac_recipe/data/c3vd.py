@@ -16,6 +16,8 @@ import tifffile
 import torch
 from torch.utils.data import Dataset
 
+from endodac_recipe.data_kinds import DATA_KINDS
+
 from .errors import DataError
 from .images import crop_image, load_rgb, pil_to_tensor, resize_lanczos
 from .samples import DepthEvalSample
@@ -23,7 +25,7 @@ from .samples import DepthEvalSample
 __all__ = ["C3VD_CROP_BOX", "C3VD_DEPTH_CAP_MM", "C3VD_DEPTH_SCALE_MM", "C3VDDepthEvalDataset", "read_c3vd_depth"]
 
 #: Evaluation caps (mm) for C3VD.
-C3VD_DEPTH_CAP_MM: tuple[float, float] = (1e-3, 100.0)
+C3VD_DEPTH_CAP_MM: tuple[float, float] = DATA_KINDS["c3vd"].depth_cap_mm
 #: PIL crop box (left, top, right, bottom).
 C3VD_CROP_BOX: tuple[int, int, int, int] = (200, 180, 1150, 900)
 #: mm per 16-bit depth unit.

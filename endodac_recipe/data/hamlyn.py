@@ -19,6 +19,8 @@ import torch
 from PIL import Image
 from torch.utils.data import Dataset
 
+from endodac_recipe.data_kinds import DATA_KINDS
+
 from .errors import DataError, raise_or_warn_problems
 from .images import crop_image, load_rgb, pil_to_tensor, resize_lanczos
 from .samples import DepthEvalSample
@@ -26,7 +28,7 @@ from .samples import DepthEvalSample
 __all__ = ["HAMLYN_CROP_BOX", "HAMLYN_DEPTH_CAP_MM", "HamlynDepthEvalDataset", "read_uint16_depth_png"]
 
 #: Evaluation caps (mm) as EndoDAC (``evaluate_depth.py``; EDaM uses 1-300 mm).
-HAMLYN_DEPTH_CAP_MM: tuple[float, float] = (1e-3, 150.0)
+HAMLYN_DEPTH_CAP_MM: tuple[float, float] = DATA_KINDS["hamlyn"].depth_cap_mm
 #: PIL crop box for sequences numbered above 13 (720x288 frames -> 410x288).
 HAMLYN_CROP_BOX: tuple[int, int, int, int] = (180, 0, 590, 288)
 

@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from endodac_recipe.data_kinds import SCARED_INTRINSICS
+
 __all__ = [
     "SCARED_NORMALIZED_K",
     "DepthEvalBatch",
@@ -33,7 +35,12 @@ __all__ = [
 #: The single normalised K that AF-SfMLearner and EndoDAC use for every SCARED frame (``datasets/scared_dataset.py``):
 #: fx = 0.82 W, fy = 1.02 H, cx = 0.5 W, cy = 0.5 H. Also the initial guess for unknown cameras.
 SCARED_NORMALIZED_K: np.ndarray = np.array(
-    [[0.82, 0.0, 0.5, 0.0], [0.0, 1.02, 0.5, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+    [
+        [SCARED_INTRINSICS[0], 0.0, SCARED_INTRINSICS[2], 0.0],
+        [0.0, SCARED_INTRINSICS[1], SCARED_INTRINSICS[3], 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ],
     dtype=np.float32,
 )
 

@@ -24,6 +24,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from endodac_recipe.data_kinds import DATA_KINDS
+
 from .errors import DataError, raise_or_warn_problems
 from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple
 from .images import image_size, load_rgb, pil_to_tensor, read_scene_points_depth, resize_lanczos
@@ -49,7 +51,7 @@ __all__ = [
 ]
 
 #: Evaluation caps (mm) for SCARED and the synthetic data (``evaluate_depth.py``).
-SCARED_DEPTH_CAP_MM: tuple[float, float] = (1e-3, 150.0)
+SCARED_DEPTH_CAP_MM: tuple[float, float] = DATA_KINDS["scared"].depth_cap_mm
 
 #: Split names -> file names in the splits folder.
 SPLIT_FILE_NAMES: dict[str, str] = {

@@ -10,16 +10,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from endodac_recipe.data_kinds import published_depth_caps
 from endodac_recipe.metrics.arrays import ArrayLike, squeeze_to_2d, to_numpy
 
 #: Ground-truth depth caps (min, max) in mm per data set, exclusive on both ends (``evaluate_depth.py``
 #: of AF-SfMLearner and EndoDAC; C3VD's 100 mm is EndoDAC's). Hamlyn uses EndoDAC's evaluator (150 mm), not EDaM's
 #: 1-300 mm: numbers with other caps are not comparable to the paper's Table 1.
-DEPTH_CAPS_MM: dict[str, tuple[float, float]] = {
-    "scared": (1e-3, 150.0),
-    "hamlyn": (1e-3, 150.0),
-    "c3vd": (1e-3, 100.0),
-}
+DEPTH_CAPS_MM: dict[str, tuple[float, float]] = published_depth_caps()
 
 #: Field order of :class:`DepthErrors`, the reference's output order.
 DEPTH_METRIC_NAMES: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")

@@ -7,12 +7,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from endodac_recipe.data_kinds import SCARED_INTRINSICS
 from endodac_recipe.metrics.arrays import ArrayLike, to_numpy
 
 INTRINSICS_NAMES: tuple[str, ...] = ("fx", "fy", "cx", "cy")
 #: The normalised SCARED intrinsics of the reference loader, (fx/W, fy/H, cx/W, cy/H) (``datasets/scared_dataset.py``);
 #: the "Ground Truth" column of the paper's Table 3.
-SCARED_NORMALISED_INTRINSICS: tuple[float, float, float, float] = (0.82, 1.02, 0.5, 0.5)
+SCARED_NORMALISED_INTRINSICS: tuple[float, float, float, float] = SCARED_INTRINSICS
 
 
 def normalise_intrinsics(K: ArrayLike, width: int, height: int) -> np.ndarray:
