@@ -291,9 +291,10 @@ def read_options(path: Path | str) -> dict[str, Any]:
     return values
 
 
-def quickstart_config(**overrides: Any) -> TrainConfig:
-    """The built-in default job: synthetic endoscopy, ViT-S, 128×160, a few minutes on 2 CPU cores."""
-    values: dict[str, Any] = dict(
+#: Where a run's options start before YAML and flags override them (``--preset``). The dataclass defaults are
+#: the paper's; the quickstart is synthetic endoscopy, ViT-S, 128×160, a few minutes on 2 CPU cores.
+PRESETS: dict[str, dict[str, Any]] = {
+    "quickstart": dict(
         data="synthetic",
         backbone="vits",
         height=128,
@@ -306,9 +307,19 @@ def quickstart_config(**overrides: Any) -> TrainConfig:
         flow_lr=2e-4,
         checkpoint_every=1000,
         log_every=10,
-    )
-    values.update(overrides)
-    return TrainConfig(**values)
+    ),
+    "paper": {},
+}
+#: What each preset is, in the line ``train`` prints.
+PRESET_SUMMARIES: dict[str, str] = {
+    "quickstart": "built-in synthetic endoscopy, ViT-S DepthNet at 128×160, 60 steps (a few minutes on a CPU)",
+    "paper": "the paper's settings: ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps",
+}
+
+
+def quickstart_config(**overrides: Any) -> TrainConfig:
+    """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 128×160, 60 steps."""
+    return TrainConfig(**{**PRESETS["quickstart"], **overrides})
 
 
 # ------------------------------------------------------------------------------- command line
@@ -347,7 +358,17 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
-    """Resolve: the quickstart preset (no --config, synthetic data) or defaults, then YAML, then flags."""
+    """The run's configuration from the parsed flags (see :func:`resolve_arguments`)."""
+    return resolve_arguments(args)[0]
+
+
+def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
+    """Resolve the options: a preset, then ``--config`` YAML, then flags; returns the config and where it started.
+
+    The preset is ``--preset``, else ``paper`` with ``--config``, else ``quickstart`` for synthetic data (the
+    no-argument run) and ``paper`` for any other data. ``--resume`` of a run folder without ``--config``
+    starts from the run's own ``config.yaml`` instead (returned as ``"resume"``).
+    """
     hints = get_type_hints(TrainConfig)
     given: dict[str, Any] = {}
     for f in fields(TrainConfig):
@@ -356,15 +377,19 @@ def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
             continue
         # Only boolean options take on / off: `--output-dir off` is a folder named off.
         given[f.name] = (value == "on") if hints[f.name] is bool else value
-    if getattr(args, "config", None):
-        try:
-            return TrainConfig.from_dict({**read_options(args.config), **given})
-        except OptionTypeError as error:
-            raise OptionTypeError(f"{args.config}: {error}") from None
-    if given.get("resume") and given.get("output_dir"):
+    config_file, preset = getattr(args, "config", None), getattr(args, "preset", None)
+    if not config_file and given.get("resume") and given.get("output_dir"):
         saved = Path(given["output_dir"]) / "config.yaml"
         if saved.is_file():
-            return TrainConfig.from_dict({**read_options(saved), **given})
-    if given.get("data", "synthetic") == "synthetic":
-        return quickstart_config(**given)
-    return TrainConfig(**given)
+            if preset:
+                raise ValueError(f"--preset {preset} with --resume: a resumed run keeps its own options ({saved}).")
+            return TrainConfig.from_dict({**read_options(saved), **given}), "resume"
+    if preset is None:
+        preset = "paper" if config_file or given.get("data", "synthetic") != "synthetic" else "quickstart"
+    values = dict(PRESETS[preset])
+    if config_file:
+        try:
+            return TrainConfig.from_dict({**values, **read_options(config_file), **given}), preset
+        except OptionTypeError as error:
+            raise OptionTypeError(f"{config_file}: {error}") from None
+    return TrainConfig.from_dict({**values, **given}), preset

@@ -1,15 +1,17 @@
 """``python -m endodac_recipe.train``: train EndoDAC, then evaluate and export the adapter.
 
-With no arguments it trains on the built-in synthetic endoscopy data (generated on first use) with a
-small ViT-S DepthNet at 128×160, in a few minutes on a CPU, evaluates on the synthetic test split and
-exports the adapter. ``--config run.yaml`` and one flag per option set everything else; the resolved
-config is saved as ``<output-dir>/config.yaml``. Multi-process: ``accelerate launch --num_processes 2
+With no arguments it uses the quickstart preset: the built-in synthetic endoscopy data (generated on first
+use) with a small ViT-S DepthNet at 128×160, a few minutes on a CPU; it evaluates on the synthetic test
+split and exports the adapter. ``--preset paper`` starts from the paper's settings instead (the default for
+other data and with ``--config``). ``--config run.yaml`` and one flag per option override the preset; the
+resolved config is saved as ``<output-dir>/config.yaml``. Multi-process: ``accelerate launch --num_processes 2
 -m endodac_recipe.train ...`` (the batch is split across processes).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import shutil
 import sys
@@ -17,7 +19,14 @@ import tempfile
 from pathlib import Path
 from typing import Optional, Sequence
 
-from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, add_config_arguments, config_from_arguments
+from endodac_recipe.config import (
+    PRESET_SUMMARIES,
+    PRESETS,
+    RANDOM_WEIGHTS_NOTE,
+    TrainConfig,
+    add_config_arguments,
+    resolve_arguments,
+)
 
 #: How the command is called when run as a module (``endodac train`` passes its own name).
 PROG = "python -m endodac_recipe.train"
@@ -29,7 +38,13 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--config", help="YAML file of options (flags given here override it).")
+    parser.add_argument(
+        "--preset",
+        choices=list(PRESETS),
+        help="Where the options start: quickstart (synthetic data, ViT-S, 60 steps) or paper (the paper's settings). "
+        "Default: quickstart for synthetic data without --config, else paper.",
+    )
+    parser.add_argument("--config", help="YAML file of options (over the preset; flags given here override it).")
     add_config_arguments(parser)
     return parser
 
@@ -125,9 +140,11 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     try:
-        config = config_from_arguments(args)
+        config, preset = resolve_arguments(args)
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
+    if os.environ.get("RANK", "0") == "0":  # one line, not one per process
+        print(_preset_line(preset))
     command = prog + " " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
     from endodac_recipe.trainer import TrainingDivergedError
 
@@ -138,6 +155,12 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     return 0
+
+
+def _preset_line(preset: str) -> str:
+    if preset == "resume":
+        return "options: the run's own (config.yaml), with the flags given here"
+    return f"preset {preset}: {PRESET_SUMMARIES[preset]} (--preset {'|'.join(PRESETS)}; --config and flags override it)"
 
 
 if __name__ == "__main__":
