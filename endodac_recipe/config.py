@@ -6,14 +6,19 @@ import argparse
 import dataclasses
 import datetime as _dt
 import math
-import os
-import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Optional, get_args, get_origin, get_type_hints
 
 import yaml
 
+from endodac_recipe.config_values import (
+    OPTION_GROUPS,
+    OptionTypeError,
+    checked_option,
+    flatten_options,
+    read_options,
+)
 from endodac_recipe.data_kinds import TRAIN_KINDS
 
 DataKind = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
@@ -128,7 +133,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         hints = get_type_hints(type(self))
         for f in fields(self):
-            setattr(self, f.name, _checked(f.name, hints[f.name], getattr(self, f.name)))
+            setattr(self, f.name, checked_option(f.name, hints[f.name], getattr(self, f.name)))
         if self.data not in TRAIN_DATA:
             raise ValueError(f"--data {self.data} cannot be trained on; choose one of {', '.join(TRAIN_DATA)}.")
         for name in ("height", "width"):
@@ -175,8 +180,18 @@ class TrainConfig:
     def save_yaml(self, path: Path | str) -> None:
         Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
 
+    def grouped(self) -> dict[str, dict[str, Any]]:
+        """The options by group (:data:`OPTION_GROUPS`): ``{"data": {...}, "model": {...}, ...}``."""
+        flat = self.to_dict()
+        return {group: {name: flat[name] for name in names} for group, names in OPTION_GROUPS.items()}
+
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        """From options flat (``backbone: vits``), by group (``model: {backbone: vits}``) or dotted.
+
+        Dotted keys name the group: ``model.backbone: vits``.
+        """
+        values = flatten_options(values)
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
@@ -210,87 +225,6 @@ _COUNTS: dict[str, int] = {
     "vit_height": 0,
     "vit_width": 0,
 }
-_ON, _OFF = ("on", "true", "yes"), ("off", "false", "no")
-
-
-class OptionTypeError(ValueError):
-    """An option's value has the wrong type (e.g. text for a number); the message names the option."""
-
-
-def _checked(name: str, kind: Any, value: Any) -> Any:
-    """``value`` as the type of option ``name``, or an :class:`OptionTypeError` naming both."""
-    if value is None and type(None) in get_args(kind):
-        return None
-    if type(None) in get_args(kind):  # Optional[X]
-        kind = next(k for k in get_args(kind) if k is not type(None))
-    got = f"got {value!r} ({type(value).__name__})"
-    if kind is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in _ON + _OFF:
-            return value.lower() in _ON
-        raise OptionTypeError(f"option {name}: expected on or off, {got}.")
-    if get_origin(kind) is Literal:
-        if isinstance(value, str) and value in get_args(kind):
-            return value
-        raise OptionTypeError(f"option {name}: expected one of {', '.join(get_args(kind))}, {got}.")
-    if kind is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise OptionTypeError(f"option {name}: expected a whole number, {got}.")
-    if kind is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, str):  # PyYAML reads 1e-4 (no dot) as text
-            try:
-                return float(value)
-            except ValueError:
-                pass
-        raise OptionTypeError(f"option {name}: expected a number, {got}.")
-    if kind is str:
-        if isinstance(value, (str, os.PathLike)):
-            return os.fspath(value)
-        raise OptionTypeError(f"option {name}: expected text, {got}; in YAML, quote it.")
-    if get_origin(kind) is list:
-        item = get_args(kind)[0]
-        if isinstance(value, (list, tuple)):
-            return [_checked(f"{name}[{i}]", item, v) for i, v in enumerate(value)]
-        raise OptionTypeError(f"option {name}: expected a list, {got}.")
-    raise TypeError(f"option {name}: no check for type {kind}")
-
-
-class _OptionLoader(yaml.SafeLoader):
-    """YAML 1.2 booleans: only true / false. PyYAML's YAML 1.1 rules also make on / off / yes / no
-    booleans, which would turn ``split: off`` or ``output_dir: yes`` into ``False`` / ``True``; here they
-    stay text (boolean options accept on / off / yes / no as text)."""
-
-
-_OptionLoader.yaml_implicit_resolvers = {
-    first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:bool"]
-    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
-}
-_OptionLoader.add_implicit_resolver(
-    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
-)
-
-
-def read_options(path: Path | str) -> dict[str, Any]:
-    """The ``option: value`` mapping of a YAML config file; invalid YAML names the file, line and column."""
-    path = Path(path)
-    try:
-        values = yaml.load(path.read_text(), Loader=_OptionLoader)
-    except yaml.MarkedYAMLError as error:
-        mark = error.problem_mark or error.context_mark
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise ValueError(f"{path} is not valid YAML{where}: {error.problem or error.context}.") from None
-    except yaml.YAMLError as error:
-        raise ValueError(f"{path} is not valid YAML: {error}.") from None
-    values = values or {}
-    if not isinstance(values, dict):
-        raise ValueError(f"{path}: a training config must be a YAML mapping of option: value.")
-    return values
-
-
 #: Where a run's options start before YAML and flags override them (``--preset``). The dataclass defaults are
 #: the paper's; the quickstart is synthetic endoscopy, ViT-S, 128×160, a few minutes on 2 CPU cores.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -330,31 +264,38 @@ def _flag(name: str) -> str:
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """One flag per :class:`TrainConfig` field; defaults stay unset so YAML and presets can fill them."""
     hints = get_type_hints(TrainConfig)
-    for f in fields(TrainConfig):
-        kind = hints[f.name]
-        help_text = f.metadata.get("help", "")
-        origin = get_origin(kind)
-        if kind is bool:
-            parser.add_argument(_flag(f.name), choices=["on", "off"], default=None, help=help_text + " (on/off)")
-        elif origin is Literal:
-            parser.add_argument(_flag(f.name), choices=list(get_args(kind)), default=None, help=help_text)
-        elif f.name in ("frame_ids",):
-            parser.add_argument(_flag(f.name), type=int, nargs="+", default=None, help=help_text)
-        elif f.name == "camera_intrinsics":
-            parser.add_argument(
-                _flag(f.name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text
-            )
-        elif kind is int:
-            parser.add_argument(_flag(f.name), type=int, default=None, help=help_text)
-        elif kind is float:
-            parser.add_argument(_flag(f.name), type=float, default=None, help=help_text)
-        else:
-            parser.add_argument(_flag(f.name), type=str, default=None, help=help_text)
+    by_name = {f.name: f for f in fields(TrainConfig)}
+    for title, names in OPTION_GROUPS.items():
+        group = parser.add_argument_group(f"{title} options")
+        for name in names:
+            _add_option(group, by_name[name], hints[name])
     # `--resume` as a plain switch too (`--resume` alone means on).
     for action in parser._actions:
         if action.dest == "resume":
             action.nargs = "?"
             action.const = "on"
+
+
+def _add_option(parser: argparse._ActionsContainer, f: dataclasses.Field, kind: Any) -> None:
+    """The flag of one option: on / off for booleans, choices for literals, typed values otherwise."""
+    help_text = f.metadata.get("help", "")
+    origin = get_origin(kind)
+    if kind is bool:
+        parser.add_argument(_flag(f.name), choices=["on", "off"], default=None, help=help_text + " (on/off)")
+    elif origin is Literal:
+        parser.add_argument(_flag(f.name), choices=list(get_args(kind)), default=None, help=help_text)
+    elif f.name in ("frame_ids",):
+        parser.add_argument(_flag(f.name), type=int, nargs="+", default=None, help=help_text)
+    elif f.name == "camera_intrinsics":
+        parser.add_argument(
+            _flag(f.name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text
+        )
+    elif kind is int:
+        parser.add_argument(_flag(f.name), type=int, default=None, help=help_text)
+    elif kind is float:
+        parser.add_argument(_flag(f.name), type=float, default=None, help=help_text)
+    else:
+        parser.add_argument(_flag(f.name), type=str, default=None, help=help_text)
 
 
 def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
@@ -383,13 +324,13 @@ def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
         if saved.is_file():
             if preset:
                 raise ValueError(f"--preset {preset} with --resume: a resumed run keeps its own options ({saved}).")
-            return TrainConfig.from_dict({**read_options(saved), **given}), "resume"
+            return TrainConfig.from_dict({**flatten_options(read_options(saved)), **given}), "resume"
     if preset is None:
         preset = "paper" if config_file or given.get("data", "synthetic") != "synthetic" else "quickstart"
     values = dict(PRESETS[preset])
     if config_file:
         try:
-            return TrainConfig.from_dict({**values, **read_options(config_file), **given}), preset
+            return TrainConfig.from_dict({**values, **flatten_options(read_options(config_file)), **given}), preset
         except OptionTypeError as error:
             raise OptionTypeError(f"{config_file}: {error}") from None
     return TrainConfig.from_dict({**values, **given}), preset
