@@ -35,7 +35,6 @@ class DataKind:
 
     Attributes:
         name: what ``--data`` / ``--eval-data`` call it.
-        layout: what ``--data-path`` names.
         train: a training builder reads it (:func:`endodac_recipe.data.build_train_dataset`).
         depth_eval: it has depth ground truth (:func:`endodac_recipe.data.build_depth_eval_dataset`).
         pose_eval: it has pose sequences (:func:`endodac_recipe.data.build_pose_eval_dataset`).
@@ -45,7 +44,6 @@ class DataKind:
     """
 
     name: str
-    layout: str
     train: bool
     depth_eval: bool
     pose_eval: bool
@@ -54,57 +52,18 @@ class DataKind:
     intrinsics: Optional[tuple[float, float, float, float]] = None
 
 
-_CAPS_150_MM, _CAPS_100_MM = (1e-3, 150.0), (1e-3, 100.0)
+#: Depth caps (min, max) in mm.
+_MM_150, _MM_100 = (1e-3, 150.0), (1e-3, 100.0)
 
-DATA_KINDS: dict[str, DataKind] = {
-    kind.name: kind
-    for kind in (
-        DataKind(
-            name="synthetic",
-            layout="a synthetic data set in SCARED's layout (generated if missing)",
-            train=True,
-            depth_eval=True,
-            pose_eval=True,
-            depth_cap_mm=_CAPS_150_MM,
-            published_caps=False,
-        ),
-        DataKind(
-            name="scared",
-            layout="the AF-SfMLearner SCARED layout",
-            train=True,
-            depth_eval=True,
-            pose_eval=True,
-            depth_cap_mm=_CAPS_150_MM,
-            intrinsics=SCARED_INTRINSICS,
-        ),
-        DataKind(
-            name="hamlyn",
-            layout="the Hamlyn rectified data set",
-            train=False,
-            depth_eval=True,
-            pose_eval=False,
-            depth_cap_mm=_CAPS_150_MM,
-        ),
-        DataKind(
-            name="c3vd",
-            layout="the C3VD data set",
-            train=False,
-            depth_eval=True,
-            pose_eval=False,
-            depth_cap_mm=_CAPS_100_MM,
-        ),
-        DataKind(
-            name="video", layout="a video file or a folder of videos", train=True, depth_eval=False, pose_eval=False
-        ),
-        DataKind(
-            name="folder",
-            layout="a folder of frames, or of frame folders",
-            train=True,
-            depth_eval=False,
-            pose_eval=False,
-        ),
-    )
-}
+_KINDS = (
+    DataKind("synthetic", train=True, depth_eval=True, pose_eval=True, depth_cap_mm=_MM_150, published_caps=False),
+    DataKind("scared", train=True, depth_eval=True, pose_eval=True, depth_cap_mm=_MM_150, intrinsics=SCARED_INTRINSICS),
+    DataKind("hamlyn", train=False, depth_eval=True, pose_eval=False, depth_cap_mm=_MM_150),
+    DataKind("c3vd", train=False, depth_eval=True, pose_eval=False, depth_cap_mm=_MM_100),
+    DataKind("video", train=True, depth_eval=False, pose_eval=False),  # a video file or a folder of videos
+    DataKind("folder", train=True, depth_eval=False, pose_eval=False),  # a folder of frames, or of frame folders
+)
+DATA_KINDS: dict[str, DataKind] = {kind.name: kind for kind in _KINDS}
 
 TRAIN_KINDS: tuple[str, ...] = tuple(name for name, kind in DATA_KINDS.items() if kind.train)
 DEPTH_EVAL_KINDS: tuple[str, ...] = tuple(name for name, kind in DATA_KINDS.items() if kind.depth_eval)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import shlex
 import sys
 from collections.abc import Sequence
 from typing import Optional
@@ -21,6 +22,16 @@ COMMANDS: dict[str, str] = {
     "export": "PEFT adapter, heads and model card of a run; --merge, --onnx",
     "infer": "depth for an image, a folder of frames or a video",
 }
+
+
+def command_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
+    """A subcommand's parser: its module docstring as the description, laid out as written."""
+    return argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+def command_line(prog: str, argv: Optional[Sequence[str]]) -> str:
+    """The command as it was typed (``argv`` None: this process's), for the model card's "Reproduce"."""
+    return prog + " " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from endodac_recipe.cli import command_parser
 from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS
 
 #: How the command is called when run as a module (``endodac evaluate`` passes its own name).
@@ -21,11 +22,7 @@ PROG = "python -m endodac_recipe.evaluate"
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=prog,
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--run", required=True, help="Training run directory, or an export folder.")
     parser.add_argument(
         "--data",

@@ -12,21 +12,18 @@ endoscope over one frozen DepthNet.
 from __future__ import annotations
 
 import argparse
-import shlex
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
+
+from endodac_recipe.cli import command_line, command_parser
 
 #: How the command is called when run as a module (``endodac export`` passes its own name).
 PROG = "python -m endodac_recipe.export"
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=prog,
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--run", required=True, help="Training run directory (holds config.yaml and checkpoints/).")
     parser.add_argument("--output", required=True, help="Export folder (created; may already hold other adapters).")
     parser.add_argument(
@@ -53,7 +50,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     from endodac_recipe.run import Run
 
     run = Path(args.run)
-    command = prog + " " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    command = command_line(prog, argv)
     try:
         out = export_run(
             run,

@@ -12,14 +12,14 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from endodac_recipe.cli import command_parser
+
 #: How the command is called when run as a module (``endodac infer`` passes its own name).
 PROG = "python -m endodac_recipe.infer"
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = command_parser(prog, __doc__)
     parser.add_argument("--model", required=True, help="An export folder (or a training run directory).")
     parser.add_argument("--input", required=True, help="Image, folder of images, or video (mp4/avi/mov/mkv).")
     parser.add_argument("--output", required=True, help="Output folder.")

@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import shlex
 import shutil
 import sys
 import tempfile
 from pathlib import Path
 from typing import Optional, Sequence
 
+from endodac_recipe.cli import command_line, command_parser
 from endodac_recipe.config import (
     PRESET_SUMMARIES,
     PRESETS,
@@ -33,11 +33,7 @@ PROG = "python -m endodac_recipe.train"
 
 
 def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=prog,
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    parser = command_parser(prog, __doc__)
     parser.add_argument(
         "--preset",
         choices=list(PRESETS),
@@ -145,7 +141,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
         parser.error(str(error))
     if os.environ.get("RANK", "0") == "0":  # one line, not one per process
         print(_preset_line(preset))
-    command = prog + " " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    command = command_line(prog, argv)
     from endodac_recipe.trainer import TrainingDivergedError
 
     try:

@@ -98,15 +98,8 @@ def compute_depth_errors(gt: ArrayLike, pred: ArrayLike) -> DepthErrors:
     rmse_log = np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2))
     abs_rel = np.mean(np.abs(diff) / g)
     sq_rel = np.mean(diff**2 / g)
-    return DepthErrors(
-        abs_rel=float(abs_rel),
-        sq_rel=float(sq_rel),
-        rmse=float(rmse),
-        rmse_log=float(rmse_log),
-        a1=float(a1),
-        a2=float(a2),
-        a3=float(a3),
-    )
+    # In DEPTH_METRIC_NAMES order, the fields' order.
+    return DepthErrors(*(float(v) for v in (abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3)))
 
 
 def resize_bilinear(x: ArrayLike, height: int, width: int) -> np.ndarray:
