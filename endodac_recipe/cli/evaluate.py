@@ -41,19 +41,20 @@ def _started_from_random_weights(model: Path) -> bool:
     """Whether the DepthNet of a run or an export was a random network rather than --weights."""
     import json
 
-    from endodac_recipe.config import TrainConfig
     from endodac_recipe.exports import EXPORT_JSON
+    from endodac_recipe.run import Run
 
     if (model / EXPORT_JSON).is_file():
         return json.loads((model / EXPORT_JSON).read_text())["base"].get("weights") is None
-    return not TrainConfig.from_yaml(model / "config.yaml").weights
+    return not Run(model).read_config().weights
 
 
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
-    from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
+    from endodac_recipe.config import RANDOM_WEIGHTS_NOTE
     from endodac_recipe.evaluation import evaluate_model
     from endodac_recipe.exports import ExportError, load_model
+    from endodac_recipe.run import Run
     from endodac_recipe.training_data import evaluation_data_path, evaluation_kind
 
     run = Path(args.run)
@@ -61,10 +62,9 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
         model = load_model(run, adapter=args.adapter)
         kind, path = args.data, args.data_path
         if kind is None or path is None:
-            config_file = run / "config.yaml"
-            if not config_file.is_file():
+            if not Run(run).is_run():
                 raise ValueError(f"{run} is not a training run: pass --data and --data-path.")
-            config = TrainConfig.from_yaml(config_file)
+            config = Run(run).read_config()
             kind = kind or evaluation_kind(config)
             path = path if path is not None else evaluation_data_path(config, kind)
             if path is None:
