@@ -21,6 +21,7 @@ from endodac_recipe.exports.layout import (
 from endodac_recipe.loaded_model import ExportError, LoadedModel, model_of_run
 from endodac_recipe.models import DepthNet, load_depth_anything
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
+from endodac_recipe.run import Run
 
 
 def _load_base(folder: Path, info: dict[str, Any]) -> DepthNet:
@@ -126,11 +127,10 @@ def load_model(path: Path | str, adapter: Optional[str] = None, merged: bool = F
     path = Path(path)
     if (path / EXPORT_JSON).is_file():
         return load_export(path, adapter=adapter, merged=merged)
-    if (path / "config.yaml").is_file():
-        from endodac_recipe.training import load_trained_system
-
+    run = Run(path)
+    if run.is_run():
         if adapter not in (None, "default"):
             raise ExportError(f"a training run holds one adapter ('default'), not {adapter!r}.")
-        system, config, _ = load_trained_system(path)
-        return model_of_run(system, config, path)
+        trained, _ = run.load()
+        return model_of_run(trained.system, trained.config, path)
     raise ExportError(f"{path} is neither an EndoDAC export ({EXPORT_JSON}) nor a training run (config.yaml).")
