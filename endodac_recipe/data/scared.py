@@ -237,6 +237,13 @@ def _open_split(root: Path | str, split: str, splits_dir: Path | str | None) -> 
     return root, split_file, lines
 
 
+def _split_problems(problems: list[str], total: int, what: str, *, skip_bad: bool = False) -> None:
+    """Missing files of a split: an error listing them (evaluation takes every line), or a warning with skip_bad."""
+    raise_or_warn_problems(
+        problems, total=total, what=what, skip_bad=skip_bad, fix="Fix the split file or restore the missing files."
+    )
+
+
 def _eval_K(root: Path, line: SplitLine, from_frame_data: bool) -> np.ndarray:
     return _folder_K(root, line, {}) if from_frame_data else SCARED_NORMALIZED_K.copy()
 
@@ -293,13 +300,7 @@ def build_scared_train_dataset(
                 normalized_K=k_tuple(k),
             )
         )
-    raise_or_warn_problems(
-        problems,
-        total=len(lines),
-        what=f"split {split_file}",
-        skip_bad=options.skip_bad,
-        fix="Fix the split file or restore the missing files.",
-    )
+    _split_problems(problems, len(lines), f"split {split_file}", skip_bad=options.skip_bad)
     shared = {r.normalized_K for r in records}
     return options.dataset(
         records,
@@ -347,13 +348,7 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
                 if not index.exists(p):
                     problems.append(f"{line.source}: {line.text!r} needs the {what} {p}, which does not exist.")
                     break
-        raise_or_warn_problems(
-            problems,
-            total=len(self.lines),
-            what=f"depth evaluation split {self.split_file}",
-            skip_bad=False,
-            fix="Fix the split file or restore the missing files.",
-        )
+        _split_problems(problems, len(self.lines), f"depth evaluation split {self.split_file}")
         self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
 
     def __len__(self) -> int:
@@ -427,13 +422,7 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
             pose_a = read_camera_pose(needed[2], context=line.source)
             pose_b = read_camera_pose(needed[3], context=line.source)
             poses.append(relative_pose(pose_a, pose_b).astype(np.float32))
-        raise_or_warn_problems(
-            problems,
-            total=len(self.lines),
-            what=f"pose evaluation split {self.split_file}",
-            skip_bad=False,
-            fix="Fix the split file or restore the missing files.",
-        )
+        _split_problems(problems, len(self.lines), f"pose evaluation split {self.split_file}")
         self.poses_gt = np.stack(poses)
         self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
 
