@@ -12,14 +12,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import tifffile
 import torch
 from torch.utils.data import Dataset
 
 from endodac_recipe.data_kinds import DATA_KINDS
 
 from .errors import DataError
-from .images import crop_image, load_rgb, pil_to_tensor, resize_lanczos
+from .images import crop_image, load_rgb, pil_to_tensor, read_tiff, resize_lanczos
 from .samples import DepthEvalSample
 
 __all__ = ["C3VD_CROP_BOX", "C3VD_DEPTH_CAP_MM", "C3VD_DEPTH_SCALE_MM", "C3VDDepthEvalDataset", "read_c3vd_depth"]
@@ -34,12 +33,7 @@ C3VD_DEPTH_SCALE_MM: float = 100.0 / 65535.0
 
 def read_c3vd_depth(path: Path | str) -> np.ndarray:
     """A C3VD 16-bit depth TIFF as (H, W) float32 mm (first channel if it has several)."""
-    try:
-        raw = tifffile.imread(path)
-    except FileNotFoundError:
-        raise DataError(f"C3VD depth file {path} does not exist.") from None
-    except Exception as exc:  # tifffile raises many types for damaged files
-        raise DataError(f"{path}: cannot read the C3VD depth TIFF ({exc}).") from exc
+    raw = read_tiff(path, f"C3VD depth file {path} does not exist.", f"{path}: cannot read the C3VD depth TIFF")
     if raw.dtype != np.uint16:
         raise DataError(f"{path}: expected a 16-bit C3VD depth TIFF (0..65535 = 0..100 mm), got {raw.dtype}.")
     if raw.ndim == 3:

@@ -99,6 +99,16 @@ def pil_to_tensor(img: Image.Image) -> Tensor:
     return torch.from_numpy(array.copy()).permute(2, 0, 1).float().div_(255.0)
 
 
+def read_tiff(path: Path | str, missing: str, damaged: str) -> np.ndarray:
+    """``tifffile.imread`` with a DataError: ``missing`` without a file, ``damaged`` (with the reason) otherwise."""
+    try:
+        return tifffile.imread(path)
+    except FileNotFoundError:
+        raise DataError(missing) from None
+    except Exception as exc:  # tifffile raises many types for damaged files
+        raise DataError(f"{damaged} ({exc}).") from exc
+
+
 def read_scene_points_depth(
     path: Path | str, image_hw: tuple[int, int] | None = None, *, context: str | None = None
 ) -> np.ndarray:
@@ -114,12 +124,10 @@ def read_scene_points_depth(
         image_hw: (height, width) of the matching RGB frame, to pick the left view and check sizes.
         context: where the file was asked for, for error messages.
     """
-    try:
-        points = tifffile.imread(path)
-    except FileNotFoundError:
-        raise DataError(f"{_where(path, context)}: ground-truth TIFF does not exist.") from None
-    except Exception as exc:  # tifffile raises many types for damaged files
-        raise DataError(f"{_where(path, context)}: cannot read the ground-truth TIFF ({exc}).") from exc
+    where = _where(path, context)
+    points = read_tiff(
+        path, f"{where}: ground-truth TIFF does not exist.", f"{where}: cannot read the ground-truth TIFF"
+    )
     if points.ndim != 3 or points.shape[-1] < 3:
         raise DataError(
             f"{_where(path, context)}: expected a 3-channel (X, Y, Z) scene_points TIFF of shape "
