@@ -6,16 +6,24 @@ import argparse
 import dataclasses
 import datetime as _dt
 import math
-import os
-import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal, Optional, get_args, get_origin, get_type_hints
 
 import yaml
 
+from endodac_recipe.config_values import (
+    OPTION_GROUPS,
+    OptionTypeError,
+    checked_option,
+    flatten_options,
+    read_options,
+)
+from endodac_recipe.data_kinds import TRAIN_KINDS
+
 DataKind = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
-TRAIN_DATA: tuple[str, ...] = ("synthetic", "scared", "video", "folder")
+#: The kinds ``--data`` may train on (the registry: :mod:`endodac_recipe.data_kinds`).
+TRAIN_DATA: tuple[str, ...] = TRAIN_KINDS
 #: Patch size of the DINOv2 ViT, and the factor the decoder pyramid needs (4 scales, ResNet strides).
 PATCH, PYRAMID = 14, 32
 #: What the training summary and every depth report say of a run without --weights.
@@ -35,44 +43,89 @@ class TrainConfig:
 
     output_dir: str = field(default="", metadata={"help": "Run directory (default: runs/endodac-<time>)."})
     data: DataKind = field(default="scared", metadata={"help": "Training data: synthetic, scared, video, folder."})
-    data_path: str = field(default="", metadata={"help": "Data root / video / frame folder (synthetic: generated if missing)."})
+    data_path: str = field(
+        default="", metadata={"help": "Data root / video / frame folder (synthetic: generated if missing)."}
+    )
     split: str = field(default="train", metadata={"help": "Split file name (synthetic/scared)."})
-    eval_data: str = field(default="", metadata={"help": "Data to evaluate on after training (default: same as --data)."})
+    eval_data: str = field(
+        default="", metadata={"help": "Data to evaluate on after training (default: same as --data)."}
+    )
     eval_data_path: str = field(default="", metadata={"help": "Path of --eval-data (default: --data-path)."})
-    synthetic_frames: int = field(default=0, metadata={"help": "Total synthetic frames when generated (0: the generator default)."})
+    synthetic_frames: int = field(
+        default=0, metadata={"help": "Total synthetic frames when generated (0: the generator default)."}
+    )
     backbone: Literal["vits", "vitb", "vitl"] = field(default="vitb", metadata={"help": "DINOv2 ViT size."})
-    version: Literal["v1", "v2"] = field(default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."})
-    weights: str = field(default="", metadata={"help": "Local Depth Anything file/folder (.pth, safetensors, HF folder); empty: random init."})
-    pose_weights: str = field(default="", metadata={"help": "Local ImageNet ResNet-18 state dict for the pose and lighting encoders."})
+    version: Literal["v1", "v2"] = field(
+        default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."}
+    )
+    weights: str = field(
+        default="",
+        metadata={"help": "Local Depth Anything file/folder (.pth, safetensors, HF folder); empty: random init."},
+    )
+    pose_weights: str = field(
+        default="", metadata={"help": "Local ImageNet ResNet-18 state dict for the pose and lighting encoders."}
+    )
     height: int = field(default=256, metadata={"help": "Input height (multiple of 32)."})
     width: int = field(default=320, metadata={"help": "Input width (multiple of 32)."})
-    vit_height: int = field(default=0, metadata={"help": "ViT input height, multiple of 14 (0: 7/8 of --height, 224 for 256)."})
-    vit_width: int = field(default=0, metadata={"help": "ViT input width, multiple of 14 (0: 7/8 of --width, 280 for 320)."})
+    vit_height: int = field(
+        default=0, metadata={"help": "ViT input height, multiple of 14 (0: 7/8 of --height, 224 for 256)."}
+    )
+    vit_width: int = field(
+        default=0, metadata={"help": "ViT input width, multiple of 14 (0: 7/8 of --width, 280 for 320)."}
+    )
     epochs: int = field(default=20, metadata={"help": "Epochs (the paper: 20)."})
     max_steps: int = field(default=0, metadata={"help": "Stop after this many optimiser steps (0: run all epochs)."})
     batch_size: int = field(default=8, metadata={"help": "Global batch size (split across processes)."})
     num_workers: int = field(default=2, metadata={"help": "DataLoader workers per process."})
-    lr: float = field(default=1e-4, metadata={"help": "AdamW learning rate of DepthNet + Pose-Intrinsics + appearance flow."})
+    lr: float = field(
+        default=1e-4, metadata={"help": "AdamW learning rate of DepthNet + Pose-Intrinsics + appearance flow."}
+    )
     flow_lr: float = field(default=1e-4, metadata={"help": "AdamW learning rate of the optical-flow network."})
     weight_decay: float = field(default=0.01, metadata={"help": "AdamW weight decay."})
-    lr_step_epochs: int = field(default=10, metadata={"help": "Step decay: multiply the learning rates by --lr-gamma every N epochs."})
+    lr_step_epochs: int = field(
+        default=10, metadata={"help": "Step decay: multiply the learning rates by --lr-gamma every N epochs."}
+    )
     lr_gamma: float = field(default=0.1, metadata={"help": "Step decay factor."})
-    warmup_steps: int = field(default=5000, metadata={"help": "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000)."})
+    warmup_steps: int = field(
+        default=5000, metadata={"help": "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000)."}
+    )
     rank: int = field(default=4, metadata={"help": "DV-LoRA / LoRA rank."})
     conv_neck: bool = field(default=True, metadata={"help": "ConvNeck blocks after blocks 3, 6, 9, 12 (on/off)."})
-    intrinsics: Literal["learn", "given"] = field(default="learn", metadata={"help": "Learn K with the intrinsics head, or use the data's K."})
-    camera_intrinsics: Optional[list[float]] = field(default=None, metadata={"help": "Normalised fx fy cx cy for video/folder data."})
-    lighting: bool = field(default=True, metadata={"help": "AF-SfMLearner optical-flow + appearance-flow modules (on/off)."})
-    adapter: Literal["dvlora", "lora", "full"] = field(default="dvlora", metadata={"help": "dvlora, lora (u, v fixed at 1), or full fine-tuning."})
+    intrinsics: Literal["learn", "given"] = field(
+        default="learn", metadata={"help": "Learn K with the intrinsics head, or use the data's K."}
+    )
+    camera_intrinsics: Optional[list[float]] = field(
+        default=None, metadata={"help": "Normalised fx fy cx cy for video/folder data."}
+    )
+    lighting: bool = field(
+        default=True, metadata={"help": "AF-SfMLearner optical-flow + appearance-flow modules (on/off)."}
+    )
+    adapter: Literal["dvlora", "lora", "full"] = field(
+        default="dvlora", metadata={"help": "dvlora, lora (u, v fixed at 1), or full fine-tuning."}
+    )
     disparity_smoothness: float = field(default=1e-3, metadata={"help": "Edge-aware smoothness weight (EndoDAC 1e-3)."})
-    min_depth: float = field(default=0.1, metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."})
-    max_depth: float = field(default=150.0, metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."})
-    frame_ids: list[int] = field(default_factory=lambda: [0, -1, 1], metadata={"help": "Target first, then neighbours."})
+    min_depth: float = field(
+        default=0.1,
+        metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."},
+    )
+    max_depth: float = field(
+        default=150.0,
+        metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."},
+    )
+    frame_ids: list[int] = field(
+        default_factory=lambda: [0, -1, 1], metadata={"help": "Target first, then neighbours."}
+    )
     seed: int = field(default=314, metadata={"help": "Random seed (the reference's 314)."})
-    mixed_precision: Literal["no", "bf16", "fp16"] = field(default="no", metadata={"help": "accelerate mixed precision."})
-    checkpoint_every: int = field(default=500, metadata={"help": "Write a checkpoint every N steps (and at every epoch end)."})
+    mixed_precision: Literal["no", "bf16", "fp16"] = field(
+        default="no", metadata={"help": "accelerate mixed precision."}
+    )
+    checkpoint_every: int = field(
+        default=500, metadata={"help": "Write a checkpoint every N steps (and at every epoch end)."}
+    )
     log_every: int = field(default=50, metadata={"help": "TensorBoard scalars every N steps (images every 4N)."})
-    skip_bad: bool = field(default=False, metadata={"help": "Skip unreadable samples with a warning instead of stopping."})
+    skip_bad: bool = field(
+        default=False, metadata={"help": "Skip unreadable samples with a warning instead of stopping."}
+    )
     evaluate: bool = field(default=True, metadata={"help": "Evaluate after training (on/off)."})
     export: bool = field(default=True, metadata={"help": "Export the adapter after training (on/off)."})
     resume: bool = field(default=False, metadata={"help": "Continue the run in --output-dir from its last checkpoint."})
@@ -80,7 +133,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         hints = get_type_hints(type(self))
         for f in fields(self):
-            setattr(self, f.name, _checked(f.name, hints[f.name], getattr(self, f.name)))
+            setattr(self, f.name, checked_option(f.name, hints[f.name], getattr(self, f.name)))
         if self.data not in TRAIN_DATA:
             raise ValueError(f"--data {self.data} cannot be trained on; choose one of {', '.join(TRAIN_DATA)}.")
         for name in ("height", "width"):
@@ -127,8 +180,18 @@ class TrainConfig:
     def save_yaml(self, path: Path | str) -> None:
         Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
 
+    def grouped(self) -> dict[str, dict[str, Any]]:
+        """The options by group (:data:`OPTION_GROUPS`): ``{"data": {...}, "model": {...}, ...}``."""
+        flat = self.to_dict()
+        return {group: {name: flat[name] for name in names} for group, names in OPTION_GROUPS.items()}
+
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
+        """From options flat (``backbone: vits``), by group (``model: {backbone: vits}``) or dotted.
+
+        Dotted keys name the group: ``model.backbone: vits``.
+        """
+        values = flatten_options(values)
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
@@ -149,93 +212,23 @@ class TrainConfig:
 
 #: Integer options and their smallest allowed value.
 _COUNTS: dict[str, int] = {
-    "batch_size": 1, "epochs": 1, "lr_step_epochs": 1, "checkpoint_every": 1, "log_every": 1, "rank": 1,
-    "max_steps": 0, "warmup_steps": 0, "num_workers": 0, "synthetic_frames": 0, "vit_height": 0, "vit_width": 0,
+    "batch_size": 1,
+    "epochs": 1,
+    "lr_step_epochs": 1,
+    "checkpoint_every": 1,
+    "log_every": 1,
+    "rank": 1,
+    "max_steps": 0,
+    "warmup_steps": 0,
+    "num_workers": 0,
+    "synthetic_frames": 0,
+    "vit_height": 0,
+    "vit_width": 0,
 }
-_ON, _OFF = ("on", "true", "yes"), ("off", "false", "no")
-
-
-class OptionTypeError(ValueError):
-    """An option's value has the wrong type (e.g. text for a number); the message names the option."""
-
-
-def _checked(name: str, kind: Any, value: Any) -> Any:
-    """``value`` as the type of option ``name``, or an :class:`OptionTypeError` naming both."""
-    if value is None and type(None) in get_args(kind):
-        return None
-    if type(None) in get_args(kind):  # Optional[X]
-        kind = next(k for k in get_args(kind) if k is not type(None))
-    got = f"got {value!r} ({type(value).__name__})"
-    if kind is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in _ON + _OFF:
-            return value.lower() in _ON
-        raise OptionTypeError(f"option {name}: expected on or off, {got}.")
-    if get_origin(kind) is Literal:
-        if isinstance(value, str) and value in get_args(kind):
-            return value
-        raise OptionTypeError(f"option {name}: expected one of {', '.join(get_args(kind))}, {got}.")
-    if kind is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        raise OptionTypeError(f"option {name}: expected a whole number, {got}.")
-    if kind is float:
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, str):  # PyYAML reads 1e-4 (no dot) as text
-            try:
-                return float(value)
-            except ValueError:
-                pass
-        raise OptionTypeError(f"option {name}: expected a number, {got}.")
-    if kind is str:
-        if isinstance(value, (str, os.PathLike)):
-            return os.fspath(value)
-        raise OptionTypeError(f"option {name}: expected text, {got}; in YAML, quote it.")
-    if get_origin(kind) is list:
-        item = get_args(kind)[0]
-        if isinstance(value, (list, tuple)):
-            return [_checked(f"{name}[{i}]", item, v) for i, v in enumerate(value)]
-        raise OptionTypeError(f"option {name}: expected a list, {got}.")
-    raise TypeError(f"option {name}: no check for type {kind}")
-
-
-class _OptionLoader(yaml.SafeLoader):
-    """YAML 1.2 booleans: only true / false. PyYAML's YAML 1.1 rules also make on / off / yes / no
-    booleans, which would turn ``split: off`` or ``output_dir: yes`` into ``False`` / ``True``; here they
-    stay text (boolean options accept on / off / yes / no as text)."""
-
-
-_OptionLoader.yaml_implicit_resolvers = {
-    first: [(tag, regexp) for tag, regexp in resolvers if tag != "tag:yaml.org,2002:bool"]
-    for first, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
-}
-_OptionLoader.add_implicit_resolver(
-    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
-)
-
-
-def read_options(path: Path | str) -> dict[str, Any]:
-    """The ``option: value`` mapping of a YAML config file; invalid YAML names the file, line and column."""
-    path = Path(path)
-    try:
-        values = yaml.load(path.read_text(), Loader=_OptionLoader)
-    except yaml.MarkedYAMLError as error:
-        mark = error.problem_mark or error.context_mark
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        raise ValueError(f"{path} is not valid YAML{where}: {error.problem or error.context}.") from None
-    except yaml.YAMLError as error:
-        raise ValueError(f"{path} is not valid YAML: {error}.") from None
-    values = values or {}
-    if not isinstance(values, dict):
-        raise ValueError(f"{path}: a training config must be a YAML mapping of option: value.")
-    return values
-
-
-def quickstart_config(**overrides: Any) -> TrainConfig:
-    """The built-in default job: synthetic endoscopy, ViT-S, 128×160, a few minutes on 2 CPU cores."""
-    values: dict[str, Any] = dict(
+#: Where a run's options start before YAML and flags override them (``--preset``). The dataclass defaults are
+#: the paper's; the quickstart is synthetic endoscopy, ViT-S, 128×160, a few minutes on 2 CPU cores.
+PRESETS: dict[str, dict[str, Any]] = {
+    "quickstart": dict(
         data="synthetic",
         backbone="vits",
         height=128,
@@ -248,9 +241,19 @@ def quickstart_config(**overrides: Any) -> TrainConfig:
         flow_lr=2e-4,
         checkpoint_every=1000,
         log_every=10,
-    )
-    values.update(overrides)
-    return TrainConfig(**values)
+    ),
+    "paper": {},
+}
+#: What each preset is, in the line ``train`` prints.
+PRESET_SUMMARIES: dict[str, str] = {
+    "quickstart": "built-in synthetic endoscopy, ViT-S DepthNet at 128×160, 60 steps (a few minutes on a CPU)",
+    "paper": "the paper's settings: ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps",
+}
+
+
+def quickstart_config(**overrides: Any) -> TrainConfig:
+    """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 128×160, 60 steps."""
+    return TrainConfig(**{**PRESETS["quickstart"], **overrides})
 
 
 # ------------------------------------------------------------------------------- command line
@@ -261,24 +264,11 @@ def _flag(name: str) -> str:
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """One flag per :class:`TrainConfig` field; defaults stay unset so YAML and presets can fill them."""
     hints = get_type_hints(TrainConfig)
-    for f in fields(TrainConfig):
-        kind = hints[f.name]
-        help_text = f.metadata.get("help", "")
-        origin = get_origin(kind)
-        if kind is bool:
-            parser.add_argument(_flag(f.name), choices=["on", "off"], default=None, help=help_text + " (on/off)")
-        elif origin is Literal:
-            parser.add_argument(_flag(f.name), choices=list(get_args(kind)), default=None, help=help_text)
-        elif f.name in ("frame_ids",):
-            parser.add_argument(_flag(f.name), type=int, nargs="+", default=None, help=help_text)
-        elif f.name == "camera_intrinsics":
-            parser.add_argument(_flag(f.name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text)
-        elif kind is int:
-            parser.add_argument(_flag(f.name), type=int, default=None, help=help_text)
-        elif kind is float:
-            parser.add_argument(_flag(f.name), type=float, default=None, help=help_text)
-        else:
-            parser.add_argument(_flag(f.name), type=str, default=None, help=help_text)
+    by_name = {f.name: f for f in fields(TrainConfig)}
+    for title, names in OPTION_GROUPS.items():
+        group = parser.add_argument_group(f"{title} options")
+        for name in names:
+            _add_option(group, by_name[name], hints[name])
     # `--resume` as a plain switch too (`--resume` alone means on).
     for action in parser._actions:
         if action.dest == "resume":
@@ -286,8 +276,40 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             action.const = "on"
 
 
+def _add_option(parser: argparse._ActionsContainer, f: dataclasses.Field, kind: Any) -> None:
+    """The flag of one option: on / off for booleans, choices for literals, typed values otherwise."""
+    help_text = f.metadata.get("help", "")
+    origin = get_origin(kind)
+    if kind is bool:
+        parser.add_argument(_flag(f.name), choices=["on", "off"], default=None, help=help_text + " (on/off)")
+    elif origin is Literal:
+        parser.add_argument(_flag(f.name), choices=list(get_args(kind)), default=None, help=help_text)
+    elif f.name in ("frame_ids",):
+        parser.add_argument(_flag(f.name), type=int, nargs="+", default=None, help=help_text)
+    elif f.name == "camera_intrinsics":
+        parser.add_argument(
+            _flag(f.name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text
+        )
+    elif kind is int:
+        parser.add_argument(_flag(f.name), type=int, default=None, help=help_text)
+    elif kind is float:
+        parser.add_argument(_flag(f.name), type=float, default=None, help=help_text)
+    else:
+        parser.add_argument(_flag(f.name), type=str, default=None, help=help_text)
+
+
 def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
-    """Resolve: the quickstart preset (no --config, synthetic data) or defaults, then YAML, then flags."""
+    """The run's configuration from the parsed flags (see :func:`resolve_arguments`)."""
+    return resolve_arguments(args)[0]
+
+
+def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
+    """Resolve the options: a preset, then ``--config`` YAML, then flags; returns the config and where it started.
+
+    The preset is ``--preset``, else ``paper`` with ``--config``, else ``quickstart`` for synthetic data (the
+    no-argument run) and ``paper`` for any other data. ``--resume`` of a run folder without ``--config``
+    starts from the run's own ``config.yaml`` instead (returned as ``"resume"``).
+    """
     hints = get_type_hints(TrainConfig)
     given: dict[str, Any] = {}
     for f in fields(TrainConfig):
@@ -296,15 +318,19 @@ def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
             continue
         # Only boolean options take on / off: `--output-dir off` is a folder named off.
         given[f.name] = (value == "on") if hints[f.name] is bool else value
-    if getattr(args, "config", None):
-        try:
-            return TrainConfig.from_dict({**read_options(args.config), **given})
-        except OptionTypeError as error:
-            raise OptionTypeError(f"{args.config}: {error}") from None
-    if given.get("resume") and given.get("output_dir"):
+    config_file, preset = getattr(args, "config", None), getattr(args, "preset", None)
+    if not config_file and given.get("resume") and given.get("output_dir"):
         saved = Path(given["output_dir"]) / "config.yaml"
         if saved.is_file():
-            return TrainConfig.from_dict({**read_options(saved), **given})
-    if given.get("data", "synthetic") == "synthetic":
-        return quickstart_config(**given)
-    return TrainConfig(**given)
+            if preset:
+                raise ValueError(f"--preset {preset} with --resume: a resumed run keeps its own options ({saved}).")
+            return TrainConfig.from_dict({**flatten_options(read_options(saved)), **given}), "resume"
+    if preset is None:
+        preset = "paper" if config_file or given.get("data", "synthetic") != "synthetic" else "quickstart"
+    values = dict(PRESETS[preset])
+    if config_file:
+        try:
+            return TrainConfig.from_dict({**values, **flatten_options(read_options(config_file)), **given}), preset
+        except OptionTypeError as error:
+            raise OptionTypeError(f"{config_file}: {error}") from None
+    return TrainConfig.from_dict({**values, **given}), preset

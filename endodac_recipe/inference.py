@@ -18,7 +18,7 @@ from PIL import Image
 from tqdm.auto import tqdm
 
 from endodac_recipe.evaluation import predict_scaled_disparity
-from endodac_recipe.exporting import LoadedModel
+from endodac_recipe.loaded_model import LoadedModel
 from endodac_recipe.metrics import resize_bilinear
 from endodac_recipe.outputs import (
     SideBySideVideoWriter,
@@ -96,7 +96,9 @@ def _video_frames(path: Path) -> tuple[Iterator[tuple[str, np.ndarray]], Optiona
             for i, frame in enumerate(container.decode(stream)):
                 yield f"{i:06d}", frame.to_ndarray(format="rgb24")
         except av.error.FFmpegError as error:
-            raise InputError(f"cannot decode video {path}: {error}. Check the file, or convert it with ffmpeg.") from error
+            raise InputError(
+                f"cannot decode video {path}: {error}. Check the file, or convert it with ffmpeg."
+            ) from error
         finally:
             container.close()
 

@@ -12,24 +12,21 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from safetensors.torch import load_file
+
+from endodac_recipe.atomic_files import load_checkpoint
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
+from endodac_recipe.data.errors import DataError
+from endodac_recipe.run import Run as RunFiles
+from endodac_recipe.run import load_trained_system
+from endodac_recipe.system import build_system
+from endodac_recipe.trainer import TrainingDivergedError, train
 from recipe_fixtures import (
     TINY_SYNTHETIC,
     constant_floor_by_hand,
     no_traceback_one_line,
     tiny_config,
     tiny_synthetic,
-)
-from safetensors.torch import load_file
-
-from endodac_recipe.checkpointing import load_checkpoint
-from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
-from endodac_recipe.data.errors import DataError
-from endodac_recipe.system import build_system
-from endodac_recipe.training import (
-    RunFiles,
-    TrainingDivergedError,
-    load_trained_system,
-    train,
 )
 
 
@@ -322,10 +319,9 @@ def test_stale_temporary_files_are_removed_on_start_and_on_resume(data: Path, tm
 
 
 def test_every_process_draws_new_augmentation_each_epoch(tmp_path: Path) -> None:
-    from recipe_fixtures import TINY_SYNTHETIC
-
     from endodac_recipe.data import ensure_synthetic_dataset
     from endodac_recipe.data.synthetic import SyntheticConfig
+    from recipe_fixtures import TINY_SYNTHETIC
 
     # 2 training sequences of 8 frames: 12 samples, 3 global batches of 4 per epoch; 4 steps reach epoch 1.
     small = ensure_synthetic_dataset(tmp_path / "data", SyntheticConfig(**{**TINY_SYNTHETIC, "num_frames": 32}))

@@ -20,6 +20,7 @@ from .c3vd import C3VD_CROP_BOX, C3VD_DEPTH_CAP_MM, C3VD_DEPTH_SCALE_MM, C3VDDep
 from .errors import DataError, DataWarning
 from .frames import FrameRecord, TrainFrameDataset
 from .hamlyn import HAMLYN_CROP_BOX, HAMLYN_DEPTH_CAP_MM, HamlynDepthEvalDataset
+from .options import TrainDataOptions
 from .samples import (
     SCARED_NORMALIZED_K,
     DepthEvalBatch,
@@ -39,16 +40,15 @@ from .scared import (
     ScaredDepthEvalDataset,
     ScaredPosePairDataset,
     SplitLine,
-    export_gt_depths,
-    export_gt_poses,
     read_camera_pose,
     read_split_file,
     relative_pose,
 )
+from .scared_ground_truth import export_gt_depths, export_gt_poses
 from .scared_raw import PrepareReport, prepare_scared
 from .synthetic import (
-    SYNTHETIC_DOMAINS,
     SCENE_STYLES,
+    SYNTHETIC_DOMAINS,
     GenerationReport,
     LightConfig,
     RenderedFrame,
@@ -102,6 +102,7 @@ __all__ = [
     "SyntheticScene",
     "TextureConfig",
     "TrainBatch",
+    "TrainDataOptions",
     "TrainFrameDataset",
     "TrainSample",
     "TrajectoryConfig",

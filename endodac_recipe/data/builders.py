@@ -9,10 +9,13 @@ import numpy as np
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS, POSE_EVAL_KINDS, TRAIN_KINDS
+
 from .c3vd import C3VDDepthEvalDataset
 from .errors import DataError
 from .frames import TrainFrameDataset
 from .hamlyn import HamlynDepthEvalDataset
+from .options import TrainDataOptions
 from .samples import DepthEvalSample
 from .scared import ScaredDepthEvalDataset, ScaredPosePairDataset, build_scared_train_dataset
 from .video import build_folder_train_dataset, build_video_train_dataset
@@ -25,10 +28,6 @@ __all__ = [
     "build_pose_eval_dataset",
     "build_train_dataset",
 ]
-
-TRAIN_KINDS: tuple[str, ...] = ("synthetic", "scared", "video", "folder")
-DEPTH_EVAL_KINDS: tuple[str, ...] = ("synthetic", "scared", "hamlyn", "c3vd")
-POSE_EVAL_KINDS: tuple[str, ...] = ("synthetic", "scared")
 
 
 def _check_kind(kind: str, allowed: tuple[str, ...], what: str) -> None:
@@ -80,7 +79,7 @@ def build_train_dataset(
         DataError: missing or bad files, naming the file (and split line).
     """
     _check_kind(kind, TRAIN_KINDS, "training")
-    common = dict(
+    options = TrainDataOptions(
         height=height,
         width=width,
         frame_ids=frame_ids,
@@ -95,11 +94,11 @@ def build_train_dataset(
     if kind in ("synthetic", "scared"):
         _require_root(kind, path)
         return build_scared_train_dataset(
-            path, split=split, splits_dir=splits_dir, intrinsics_from_frame_data=kind == "synthetic", **common
+            path, options, split=split, splits_dir=splits_dir, intrinsics_from_frame_data=kind == "synthetic"
         )
     if kind == "video":
-        return build_video_train_dataset(path, cache_dir=cache_dir, **common)
-    return build_folder_train_dataset(path, **common)
+        return build_video_train_dataset(path, options, cache_dir=cache_dir)
+    return build_folder_train_dataset(path, options)
 
 
 def _require_root(kind: str, path: Path | str) -> None:

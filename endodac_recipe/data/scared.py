@@ -1,4 +1,6 @@
-"""SCARED in the AF-SfMLearner layout (ShuweiShao/AF-SfMLearner ``datasets/scared_dataset.py``, ``splits/endovis/``), also written by the synthetic generator.
+"""SCARED in the AF-SfMLearner layout (ShuweiShao/AF-SfMLearner ``datasets/scared_dataset.py``, ``splits/endovis/``).
+
+The synthetic generator writes the same layout.
 
 Layout under the data root::
 
@@ -14,7 +16,6 @@ A split line's ``frame_index`` is the 1-based RGB frame; its ground truth is ``f
 from __future__ import annotations
 
 import json
-import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +24,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from endodac_recipe.data_kinds import DATA_KINDS
+
 from .errors import DataError, raise_or_warn_problems
-from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple, validate_frame_ids
+from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple
 from .images import image_size, load_rgb, pil_to_tensor, read_scene_points_depth, resize_lanczos
+from .options import TrainDataOptions
 from .samples import SCARED_NORMALIZED_K, DepthEvalSample, PosePairSample, as_normalized_K
 
 __all__ = [
@@ -35,8 +39,6 @@ __all__ = [
     "ScaredPosePairDataset",
     "SplitLine",
     "build_scared_train_dataset",
-    "export_gt_depths",
-    "export_gt_poses",
     "find_split_file",
     "frame_data_path",
     "image_path",
@@ -49,7 +51,7 @@ __all__ = [
 ]
 
 #: Evaluation caps (mm) for SCARED and the synthetic data (``evaluate_depth.py``).
-SCARED_DEPTH_CAP_MM: tuple[float, float] = (1e-3, 150.0)
+SCARED_DEPTH_CAP_MM: tuple[float, float] = DATA_KINDS["scared"].depth_cap_mm
 
 #: Split names -> file names in the splits folder.
 SPLIT_FILE_NAMES: dict[str, str] = {
@@ -235,24 +237,22 @@ def _open_split(root: Path | str, split: str, splits_dir: Path | str | None) -> 
     return root, split_file, lines
 
 
+def _split_problems(problems: list[str], total: int, what: str, *, skip_bad: bool = False) -> None:
+    """Missing files of a split: an error listing them (evaluation takes every line), or a warning with skip_bad."""
+    raise_or_warn_problems(
+        problems, total=total, what=what, skip_bad=skip_bad, fix="Fix the split file or restore the missing files."
+    )
+
+
 def _eval_K(root: Path, line: SplitLine, from_frame_data: bool) -> np.ndarray:
     return _folder_K(root, line, {}) if from_frame_data else SCARED_NORMALIZED_K.copy()
 
 
 def build_scared_train_dataset(
     root: Path | str,
+    options: TrainDataOptions,
     *,
-    height: int,
-    width: int,
-    frame_ids: Sequence[int] = (0, -1, 1),
     split: str = "train",
-    num_scales: int = 4,
-    augment: bool = True,
-    intrinsics: np.ndarray | None = None,
-    stride: int = 1,
-    crop: Sequence[int] | None = None,
-    skip_bad: bool = False,
-    seed: int | None = None,
     splits_dir: Path | str | None = None,
     intrinsics_from_frame_data: bool = False,
 ) -> TrainFrameDataset:
@@ -265,9 +265,8 @@ def build_scared_train_dataset(
     Raises:
         DataError: a split line names a frame (or neighbour) that does not exist, naming file and line.
     """
-    ids = validate_frame_ids(frame_ids)
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}.")
+    ids = options.checked_frame_ids()
+    stride, intrinsics = options.stride, options.intrinsics
     root, split_file, lines = _open_split(root, split, splits_dir)
     fixed_K = as_normalized_K(intrinsics) if intrinsics is not None else SCARED_NORMALIZED_K
     index = FileIndex()
@@ -301,25 +300,12 @@ def build_scared_train_dataset(
                 normalized_K=k_tuple(k),
             )
         )
-    raise_or_warn_problems(
-        problems,
-        total=len(lines),
-        what=f"split {split_file}",
-        skip_bad=skip_bad,
-        fix="Fix the split file or restore the missing files.",
-    )
+    _split_problems(problems, len(lines), f"split {split_file}", skip_bad=options.skip_bad)
     shared = {r.normalized_K for r in records}
-    return TrainFrameDataset(
+    return options.dataset(
         records,
-        height=height,
-        width=width,
-        frame_ids=ids,
-        num_scales=num_scales,
-        augment=augment,
-        crop=crop,
+        ids,
         intrinsics_known=True,
-        skip_bad=skip_bad,
-        seed=seed,
         depth_cap_mm=SCARED_DEPTH_CAP_MM,
         normalized_K=np.asarray(next(iter(shared)), dtype=np.float32).reshape(4, 4) if len(shared) == 1 else None,
         description=f"split {split_file}",
@@ -362,13 +348,7 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
                 if not index.exists(p):
                     problems.append(f"{line.source}: {line.text!r} needs the {what} {p}, which does not exist.")
                     break
-        raise_or_warn_problems(
-            problems,
-            total=len(self.lines),
-            what=f"depth evaluation split {self.split_file}",
-            skip_bad=False,
-            fix="Fix the split file or restore the missing files.",
-        )
+        _split_problems(problems, len(self.lines), f"depth evaluation split {self.split_file}")
         self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
 
     def __len__(self) -> int:
@@ -442,13 +422,7 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
             pose_a = read_camera_pose(needed[2], context=line.source)
             pose_b = read_camera_pose(needed[3], context=line.source)
             poses.append(relative_pose(pose_a, pose_b).astype(np.float32))
-        raise_or_warn_problems(
-            problems,
-            total=len(self.lines),
-            what=f"pose evaluation split {self.split_file}",
-            skip_bad=False,
-            fix="Fix the split file or restore the missing files.",
-        )
+        _split_problems(problems, len(self.lines), f"pose evaluation split {self.split_file}")
         self.poses_gt = np.stack(poses)
         self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
 
@@ -469,70 +443,3 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
             pose_gt=torch.from_numpy(self.poses_gt[i].copy()),
             name=f"{line.folder} {k}",
         )
-
-
-def _write_npz_streaming(path: Path, shape: tuple[int, ...], chunks, compress: bool = True) -> None:
-    # np.savez_compressed needs the whole (N, H, W) array in memory (2.9 GB for SCARED); write the
-    # .npy member of the zip chunk by chunk instead. np.load reads the result as usual.
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    # Level 1: float depth barely compresses further, and level 6 is several times slower.
-    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    with zipfile.ZipFile(tmp, "w", compression=method, compresslevel=1 if compress else None, allowZip64=True) as zf:
-        with zf.open("data.npy", "w", force_zip64=True) as f:
-            descr = np.lib.format.dtype_to_descr(np.dtype(np.float32))
-            header = {"descr": descr, "fortran_order": False, "shape": shape}
-            np.lib.format.write_array_header_2_0(f, header)
-            for chunk in chunks:
-                f.write(np.ascontiguousarray(chunk, dtype=np.float32).tobytes())
-    tmp.replace(path)
-
-
-def export_gt_depths(
-    root: Path | str,
-    *,
-    split: str = "test",
-    splits_dir: Path | str | None = None,
-    output: Path | str | None = None,
-    compress: bool = True,
-) -> Path:
-    """Write ``gt_depths.npz`` (key ``"data"``, (N, H0, W0) float32 mm) in split-file order (``export_gt_depth.py``).
-
-    Default output: next to the split file. ``compress=False`` stores the array (as ``np.savez``);
-    both read back with ``np.load(path)["data"]``.
-    """
-    dataset = ScaredDepthEvalDataset(root, height=1, width=1, split=split, splits_dir=splits_dir)
-    first = dataset.depth(0)
-    output = Path(output) if output is not None else dataset.split_file.parent / "gt_depths.npz"
-
-    def chunks():
-        yield first
-        for i in range(1, len(dataset)):
-            depth = dataset.depth(i)
-            if depth.shape != first.shape:
-                raise DataError(
-                    f"{dataset.lines[i].source}: ground truth is {depth.shape} but the first one is {first.shape}; "
-                    "gt_depths.npz needs one size."
-                )
-            yield depth
-
-    _write_npz_streaming(output, (len(dataset), *first.shape), chunks(), compress=compress)
-    return output
-
-
-def export_gt_poses(
-    root: Path | str,
-    *,
-    sequence: str = "sequence1",
-    splits_dir: Path | str | None = None,
-    output: Path | str | None = None,
-) -> Path:
-    """Write ``gt_poses_<sequence>.npz`` (key ``"data"``, (N, 4, 4) float32, T_k = P_{k+1} P_k^-1, mm).
-
-    Default output: next to the split file (EndoDAC keeps it in ``splits/endovis/curve/``).
-    """
-    dataset = ScaredPosePairDataset(root, height=1, width=1, sequence=sequence, splits_dir=splits_dir)
-    output = Path(output) if output is not None else dataset.split_file.parent / f"gt_poses_{sequence}.npz"
-    output.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(output, data=dataset.poses_gt)
-    return output
