@@ -365,7 +365,7 @@ def retime_inference(output: Path, preset: Preset, repeats: int = 20) -> dict[st
     ``zero_shot``, each run folder's networks for the trained rows) on one target test frame, interleaved
     over ``repeats`` rounds, and writes the medians into the row files (``inference_retimed``: True).
     """
-    from endodac_recipe.exporting import load_model
+    from endodac_recipe.exports import load_model
 
     f = preset.foundation
     foundation = build_foundation(output / "foundation", f, progress=False)

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import io
+import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -68,3 +73,36 @@ def no_traceback_one_line(stderr: str) -> str:
     lines = [line for line in stderr.splitlines() if line.strip() and "Warning" not in line and not line.startswith(" ")]
     assert lines, "the command printed no error"
     return lines[-1]
+
+
+@dataclass
+class CommandResult:
+    """What a command left: its exit status and what it printed (as ``subprocess.CompletedProcess``)."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_command(command: str, *args: str, cwd: Path) -> CommandResult:
+    """``endodac <command> ARGS`` run in this process from ``cwd``, its stdout / stderr captured.
+
+    The subcommand's ``main`` is what both ``endodac <command>`` and ``python -m endodac_recipe.<command>``
+    call (tests/test_cli.py checks those two entry points themselves), so its exit status and messages are
+    the command's; in-process it skips a new interpreter's import of torch, PEFT and transformers (10-30 s
+    per call on 2 cores). An exception that escapes ``main`` propagates and fails the test, as the traceback
+    of a real process would.
+    """
+    module = importlib.import_module(f"endodac_recipe.cli.{command}")
+    out, err = io.StringIO(), io.StringIO()
+    previous = os.getcwd()
+    os.chdir(cwd)
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = module.main(list(args))
+            except SystemExit as stop:  # argparse's usage errors and --help
+                code = stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 1)
+    finally:
+        os.chdir(previous)
+    return CommandResult(int(code or 0), out.getvalue(), err.getvalue())

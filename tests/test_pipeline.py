@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +17,14 @@ from endodac_recipe.exports import ExportError, export_run, load_model
 from endodac_recipe.inference import InputError, run_inference
 from endodac_recipe.outputs import load_depth_png16, read_ply
 from endodac_recipe.trainer import train
-from recipe_fixtures import constant_floor_by_hand, no_traceback_one_line, tiny_config, tiny_synthetic
+from recipe_fixtures import (
+    CommandResult,
+    constant_floor_by_hand,
+    no_traceback_one_line,
+    run_command,
+    tiny_config,
+    tiny_synthetic,
+)
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +59,8 @@ def _video(path: Path, frames: int = 4, size: tuple[int, int] = (128, 160)) -> P
     return path
 
 
-def _cli(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", f"endodac_recipe.{module}", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=600)
+def _cli(module: str, *args: str, cwd: Path) -> CommandResult:
+    return run_command(module, *args, cwd=cwd)
 
 
 def test_evaluate_export_load_infer(runs: dict[str, Path], data: Path, tmp_path: Path) -> None:

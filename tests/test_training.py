@@ -23,8 +23,10 @@ from endodac_recipe.system import build_system
 from endodac_recipe.trainer import TrainingDivergedError, train
 from recipe_fixtures import (
     TINY_SYNTHETIC,
+    CommandResult,
     constant_floor_by_hand,
     no_traceback_one_line,
+    run_command,
     tiny_config,
     tiny_synthetic,
 )
@@ -115,10 +117,8 @@ def test_refuses_to_overwrite_a_run_and_resume_needs_a_checkpoint(data: Path, tm
         train(tiny_config(data, tmp_path / "empty", max_steps=1, resume=True), quiet=True)
 
 
-def _cli(*args: str, cwd: Path, timeout: int = 900) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.run([sys.executable, "-m", "endodac_recipe.train", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+def _cli(*args: str, cwd: Path) -> CommandResult:
+    return run_command("train", *args, cwd=cwd)
 
 
 def _common_flags(data: Path) -> list[str]:
@@ -209,7 +209,7 @@ def test_nan_loss_stops_with_step_and_checkpoint(data: Path, tmp_path: Path) -> 
     ],
 )
 def test_bad_options_fail_before_training(data: Path, tmp_path: Path, flags: list[str], message: str) -> None:
-    result = _cli(*_common_flags(data), *flags, "--output-dir", str(tmp_path / "run"), cwd=tmp_path, timeout=300)
+    result = _cli(*_common_flags(data), *flags, "--output-dir", str(tmp_path / "run"), cwd=tmp_path)
     assert result.returncode != 0 and message in result.stderr, result.stderr[-2000:]
     assert not (tmp_path / "run" / "checkpoints").exists()
 
@@ -245,6 +245,7 @@ def _two_processes(*command: str, cwd: Path, **env: str) -> subprocess.Completed
                            *command], cwd=cwd, env=environment, capture_output=True, text=True, timeout=1200, check=False)
 
 
+@pytest.mark.slow  # two processes through torchrun: 1-1.5 minutes on 2 cores
 def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path: Path) -> None:
     flags = [*_common_flags(data), "--max-steps", "3", "--warmup-steps", "2", "--batch-size", "4", "--export", "off"]
     single = _cli(*flags, "--output-dir", str(tmp_path / "one"), cwd=tmp_path)
@@ -318,6 +319,7 @@ def test_stale_temporary_files_are_removed_on_start_and_on_resume(data: Path, tm
     assert not list(run.root.rglob("*.tmp"))
 
 
+@pytest.mark.slow  # two processes through torchrun: 1-1.5 minutes on 2 cores
 def test_every_process_draws_new_augmentation_each_epoch(tmp_path: Path) -> None:
     from endodac_recipe.data import ensure_synthetic_dataset
     from endodac_recipe.data.synthetic import SyntheticConfig
@@ -389,8 +391,7 @@ def test_weights_that_are_not_a_checkpoint_are_named(data: Path, tmp_path: Path,
 def test_weights_that_run_code_end_the_command_with_one_line(data: Path, tmp_path: Path) -> None:
     weights = tmp_path / "depth_anything_vits14.pth"
     _code(weights)
-    result = _cli(*_common_flags(data), "--weights", str(weights), "--output-dir", str(tmp_path / "run"), cwd=tmp_path,
-                  timeout=300)
+    result = _cli(*_common_flags(data), "--weights", str(weights), "--output-dir", str(tmp_path / "run"), cwd=tmp_path)
     line = no_traceback_one_line(result.stderr)
     assert result.returncode == 2 and line.startswith(f"error: {weights} holds objects other than tensors"), result.stderr
     assert not (tmp_path / "run").exists() and not Path(str(weights) + ".ran").exists()

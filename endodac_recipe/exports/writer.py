@@ -200,8 +200,9 @@ def _merged_depth_net(depth: nn.Module) -> DepthNet:
     return depth
 
 
-def print_sizes(folder: Path | str, stream=sys.stdout) -> None:
-    """Print the size of every file of an export."""
+def print_sizes(folder: Path | str, stream=None) -> None:
+    """Print the size of every file of an export (to ``stream``, default: the current ``sys.stdout``)."""
+    stream = stream if stream is not None else sys.stdout
     folder = Path(folder)
     for path in sorted(p for p in folder.rglob("*") if p.is_file()):
         print(f"  {path.relative_to(folder)}  {path.stat().st_size / 1e6:9.2f} MB", file=stream)
