@@ -232,6 +232,7 @@ def test_generation_is_reproducible_from_seed(tmp_path: Path) -> None:
     assert not np.array_equal(a["dataset1/keyframe1/image_02/data/0000000001.png"], c["dataset1/keyframe1/image_02/data/0000000001.png"])
 
 
+@pytest.mark.slow  # spawns worker processes (each imports torch): ~15 s on 2 cores
 def test_workers_give_the_same_files_as_in_process(tmp_path: Path) -> None:
     config = SyntheticConfig(width=32, height=24, num_frames=60, num_sequences=3, test_sequences=1, seed=2)
     generate_synthetic_dataset(tmp_path / "a", config, workers=0)
