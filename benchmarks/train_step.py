@@ -63,7 +63,10 @@ def _worker(spec: dict) -> None:
     from endodac_recipe.config import quickstart_config
     from endodac_recipe.data.samples import TrainBatch
     from endodac_recipe.system import build_system
-    from endodac_recipe.trainer import build_optimizers
+    try:
+        from endodac_recipe.trainer import build_optimizers
+    except ImportError:  # a --baseline-tree from before the trainer module (e.g. 4c8c4d6)
+        from endodac_recipe.training import build_optimizers
 
     if spec["threads"]:
         torch.set_num_threads(spec["threads"])
