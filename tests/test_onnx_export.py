@@ -114,6 +114,7 @@ def _codes(path: Path) -> np.ndarray:
         return np.array(image).astype(np.int64)
 
 
+@pytest.mark.slow  # over 20 s on 2 cores (the default suite's budget is 10 min)
 def test_infer_onnx_writes_the_pytorch_depth_pngs(run: tuple[Path, Path], tmp_path: Path, capsys) -> None:
     run_dir, data = run
     export = tmp_path / "export"

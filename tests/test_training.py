@@ -89,6 +89,7 @@ def _trained(run: Path) -> dict[str, torch.Tensor]:
     return load_checkpoint(RunFiles(run).checkpoint)["trained"]
 
 
+@pytest.mark.slow  # over 20 s on 2 cores (the default suite's budget is 10 min)
 def test_interrupt_and_resume_equals_uninterrupted(data: Path, tmp_path: Path) -> None:
     # 28 training samples, batch 4: 7 steps per epoch, so the cut (step 8) and the resumption are in epoch 1
     steps = dict(max_steps=9, warmup_steps=3, checkpoint_every=2, batch_size=4, lighting=False)
@@ -126,6 +127,7 @@ def _common_flags(data: Path) -> list[str]:
             "--num-workers", "0", "--evaluate", "off", "--seed", "7"]
 
 
+@pytest.mark.slow  # over 20 s on 2 cores (the default suite's budget is 10 min)
 def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path) -> None:
     # the long run takes flags; the short one the long run's saved config.yaml, edited, with a flag on top
     long = _cli(*_common_flags(data), "--max-steps", "8", "--warmup-steps", "3", "--output-dir", str(tmp_path / "long"),
