@@ -477,12 +477,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--retime", action="store_true",
                         help="re-time the inference of every finished row side by side, then write the tables")
     args = parser.parse_args(argv)
-    if args.retime:
-        preset = PRESETS[args.preset] if args.steps is None else replace(PRESETS[args.preset], steps=args.steps)
-        for name, ms in retime_inference(args.output, preset).items():
-            print(f"{name}: {ms:.1f} ms/frame")
     if args.steps is not None and args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
+    if args.retime:  # inference does not depend on the step budget: the preset's foundation and rows suffice
+        for name, ms in retime_inference(args.output, PRESETS[args.preset]).items():
+            print(f"{name}: {ms:.1f} ms/frame")
     result = run(args.preset, args.output, tuple(args.variants), tuple(args.seeds) if args.seeds else None,
                  steps=args.steps)
     print(markdown(result))
