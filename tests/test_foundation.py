@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -98,7 +99,8 @@ TINY = dict(height=64, width=64, frames=30, steps=4, pose_steps=2, batch_size=2,
 @pytest.fixture(scope="module")
 def tiny_foundation(tmp_path_factory):
     root = tmp_path_factory.mktemp("foundation")
-    return build_foundation(root, FoundationConfig(**TINY), progress=False)
+    yield build_foundation(root, FoundationConfig(**TINY), progress=False)
+    shutil.rmtree(root, ignore_errors=True)  # ~0.6 GB of checkpoints
 
 
 def test_foundation_files_load_as_released_weights(tiny_foundation):

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import copy
 import json
+import shutil
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -101,12 +103,13 @@ def test_export_onnx_refuses_an_unmerged_model_and_a_failed_check(tmp_path: Path
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory) -> tuple[Path, Path]:
+def run(tmp_path_factory) -> Iterator[tuple[Path, Path]]:
     """A one-step training run on tiny synthetic data (ViT-S at 64×96, ConvNeck on) and its data folder."""
     root = tmp_path_factory.mktemp("onnx_run")
     data = tiny_synthetic(root / "data")
     train(tiny_config(data, root / "run", max_steps=1, warmup_steps=1), quiet=True)
-    return root / "run", data
+    yield root / "run", data
+    shutil.rmtree(root, ignore_errors=True)  # ~0.6 GB of checkpoints
 
 
 def _codes(path: Path) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ def data(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def runs(data: Path, tmp_path_factory) -> dict[str, Path]:
+def runs(data: Path, tmp_path_factory) -> Iterator[dict[str, Path]]:
     """Two short runs over the same frozen base: two 'endoscopes'."""
     root = tmp_path_factory.mktemp("runs")
     out = {}
@@ -41,7 +42,8 @@ def runs(data: Path, tmp_path_factory) -> dict[str, Path]:
         # Same seed, so the same random base DepthNet; another learning rate gives another adapter.
         train(tiny_config(data, root / name, max_steps=3, warmup_steps=2, lr=lr), quiet=True)
         out[name] = root / name
-    return out
+    yield out
+    shutil.rmtree(root, ignore_errors=True)  # ~1 GB of checkpoints; the disk is shared with the rest of the suite
 
 
 def _video(path: Path, frames: int = 4, size: tuple[int, int] = (128, 160)) -> Path:
