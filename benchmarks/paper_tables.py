@@ -136,7 +136,7 @@ def row_config(variant: str, preset: Preset, foundation: Foundation, target: Pat
         "endodac_no_lighting": dict(lighting=False),
         "endodac_given_intrinsics": dict(intrinsics="given"),
     }[variant])
-    return TrainConfig(**values)
+    return TrainConfig.from_dict(values)
 
 
 @torch.no_grad()
@@ -190,7 +190,7 @@ def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: P
     depth = report.results.depth[0]
     ate = [p.ate_mean for p in report.results.pose]
     k = report.results.intrinsics
-    if config.adapter == "full":
+    if config.model.adapter == "full":
         trainable = sum(p.numel() for p in model.depth.parameters())
     else:
         trainable = parameter_breakdown(model.depth).warmup_trainable
@@ -200,7 +200,7 @@ def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: P
 
     return {"variant": variant, **depth.errors.to_dict(), "ate": float(np.mean(ate)) if ate else None,
             "intrinsics_error_pct": dict(zip(INTRINSICS, k.percentage_error)) if k and k.percentage_error and
-            config.intrinsics == "learn" else None,
+            config.model.intrinsics == "learn" else None,
             "learned_intrinsics": dict(zip(INTRINSICS, k.mean)) if k else None,
             "trainable_params": int(trainable), "train_ms_per_step": 1000 * result.seconds / max(1, result.steps),
             "steps": result.steps, "photometric_start": result.photometric_start,

@@ -82,12 +82,15 @@ def _worker(spec: dict) -> None:
     for group in [g for opt in (main_opt, flow_opt) if opt is not None for g in opt.param_groups]:
         if foreach is not None:
             group["foreach"] = foreach
-    b, h, w = config.batch_size, config.height, config.width
-    frames = len(config.frame_ids)
+    # A --baseline-tree from before the option groups (e.g. 5c24284) has a flat config.
+    data, optimisation = (config.data, config.optimisation) if hasattr(config, "optimisation") else (config, config)
+    b, h, w = optimisation.batch_size, data.height, data.width
+    frame_ids = tuple(data.frame_ids)
+    frames = len(frame_ids)
     color = torch.rand(b, frames, 3, h, w, device=device)
     K = torch.tensor([[0.82 * w, 0, 0.5 * w, 0], [0, 1.02 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]], device=device)
     K = K.expand(b, 4, 4, 4).clone()
-    batch = TrainBatch(tuple(config.frame_ids), color, (color * 1.1).clamp(0, 1), K, torch.linalg.inv(K), True,
+    batch = TrainBatch(frame_ids, color, (color * 1.1).clamp(0, 1), K, torch.linalg.inv(K), True,
                        torch.arange(b), [""] * b)
 
     def sync() -> None:

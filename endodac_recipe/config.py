@@ -1,31 +1,56 @@
-"""The training configuration: one typed dataclass, read from flags and YAML, saved beside each run."""
+"""The training configuration: four typed option groups in one dataclass, read from flags and YAML, saved
+beside each run (the groups: :mod:`endodac_recipe.config_groups`)."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime as _dt
-import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional, get_args, get_origin, get_type_hints
+from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 import yaml
 
-from endodac_recipe.config_values import (
+from endodac_recipe.config_groups import (
+    GROUPS,
     OPTION_GROUPS,
-    OptionTypeError,
-    checked_option,
+    OPTIONS,
+    PATCH,
+    PYRAMID,
+    DataOptions,
+    ModelOptions,
+    OptimisationOptions,
+    RunOptions,
+    flag,
     flatten_options,
-    read_options,
+    option_field,
 )
+from endodac_recipe.config_values import OptionTypeError, read_options
 from endodac_recipe.data_kinds import TRAIN_KINDS
 
-DataKind = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
+__all__ = [
+    "OPTIONS",
+    "OPTION_GROUPS",
+    "PATCH",
+    "PRESETS",
+    "PRESET_SUMMARIES",
+    "PYRAMID",
+    "RANDOM_WEIGHTS_NOTE",
+    "TRAIN_DATA",
+    "DataOptions",
+    "ModelOptions",
+    "OptimisationOptions",
+    "OptionTypeError",
+    "RunOptions",
+    "TrainConfig",
+    "add_config_arguments",
+    "config_from_arguments",
+    "quickstart_config",
+    "resolve_arguments",
+]
+
 #: The kinds ``--data`` may train on (the registry: :mod:`endodac_recipe.data_kinds`).
 TRAIN_DATA: tuple[str, ...] = TRAIN_KINDS
-#: Patch size of the DINOv2 ViT, and the factor the decoder pyramid needs (4 scales, ResNet strides).
-PATCH, PYRAMID = 14, 32
 #: What the training summary and every depth report say of a run without --weights.
 RANDOM_WEIGHTS_NOTE = (
     "The DepthNet started from random weights (no --weights), not from a pretrained Depth Anything model, so "
@@ -35,168 +60,65 @@ RANDOM_WEIGHTS_NOTE = (
 
 @dataclass
 class TrainConfig:
-    """Everything a training run needs. Defaults are the paper's (SCARED at 256×320, ViT-B, 20 epochs).
+    """Everything a training run needs, in four groups. Defaults are the paper's (SCARED at 256×320, ViT-B, 20
+    epochs).
 
     ``python -m endodac_recipe.train`` with no arguments uses :func:`quickstart_config` instead: the
-    built-in synthetic data, a small ViT-S DepthNet at a small resolution, a few minutes on a CPU.
+    built-in synthetic data, a small ViT-S DepthNet at a small resolution, a few minutes on a CPU. Code that
+    has options by their flat names builds a config with :meth:`from_dict` or :func:`quickstart_config`.
     """
 
-    output_dir: str = field(default="", metadata={"help": "Run directory (default: runs/endodac-<time>)."})
-    data: DataKind = field(default="scared", metadata={"help": "Training data: synthetic, scared, video, folder."})
-    data_path: str = field(
-        default="", metadata={"help": "Data root / video / frame folder (synthetic: generated if missing)."}
-    )
-    split: str = field(default="train", metadata={"help": "Split file name (synthetic/scared)."})
-    eval_data: str = field(
-        default="", metadata={"help": "Data to evaluate on after training (default: same as --data)."}
-    )
-    eval_data_path: str = field(default="", metadata={"help": "Path of --eval-data (default: --data-path)."})
-    synthetic_frames: int = field(
-        default=0, metadata={"help": "Total synthetic frames when generated (0: the generator default)."}
-    )
-    backbone: Literal["vits", "vitb", "vitl"] = field(default="vitb", metadata={"help": "DINOv2 ViT size."})
-    version: Literal["v1", "v2"] = field(
-        default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."}
-    )
-    weights: str = field(
-        default="",
-        metadata={"help": "Local Depth Anything file/folder (.pth, safetensors, HF folder); empty: random init."},
-    )
-    pose_weights: str = field(
-        default="", metadata={"help": "Local ImageNet ResNet-18 state dict for the pose and lighting encoders."}
-    )
-    height: int = field(default=256, metadata={"help": "Input height (multiple of 32)."})
-    width: int = field(default=320, metadata={"help": "Input width (multiple of 32)."})
-    vit_height: int = field(
-        default=0, metadata={"help": "ViT input height, multiple of 14 (0: 7/8 of --height, 224 for 256)."}
-    )
-    vit_width: int = field(
-        default=0, metadata={"help": "ViT input width, multiple of 14 (0: 7/8 of --width, 280 for 320)."}
-    )
-    epochs: int = field(default=20, metadata={"help": "Epochs (the paper: 20)."})
-    max_steps: int = field(default=0, metadata={"help": "Stop after this many optimiser steps (0: run all epochs)."})
-    batch_size: int = field(default=8, metadata={"help": "Global batch size (split across processes)."})
-    num_workers: int = field(default=2, metadata={"help": "DataLoader workers per process."})
-    lr: float = field(
-        default=1e-4, metadata={"help": "AdamW learning rate of DepthNet + Pose-Intrinsics + appearance flow."}
-    )
-    flow_lr: float = field(default=1e-4, metadata={"help": "AdamW learning rate of the optical-flow network."})
-    weight_decay: float = field(default=0.01, metadata={"help": "AdamW weight decay."})
-    lr_step_epochs: int = field(
-        default=10, metadata={"help": "Step decay: multiply the learning rates by --lr-gamma every N epochs."}
-    )
-    lr_gamma: float = field(default=0.1, metadata={"help": "Step decay factor."})
-    warmup_steps: int = field(
-        default=5000, metadata={"help": "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000)."}
-    )
-    rank: int = field(default=4, metadata={"help": "DV-LoRA / LoRA rank."})
-    conv_neck: bool = field(default=True, metadata={"help": "ConvNeck blocks after blocks 3, 6, 9, 12 (on/off)."})
-    intrinsics: Literal["learn", "given"] = field(
-        default="learn", metadata={"help": "Learn K with the intrinsics head, or use the data's K."}
-    )
-    camera_intrinsics: Optional[list[float]] = field(
-        default=None, metadata={"help": "Normalised fx fy cx cy for video/folder data."}
-    )
-    lighting: bool = field(
-        default=True, metadata={"help": "AF-SfMLearner optical-flow + appearance-flow modules (on/off)."}
-    )
-    adapter: Literal["dvlora", "lora", "full"] = field(
-        default="dvlora", metadata={"help": "dvlora, lora (u, v fixed at 1), or full fine-tuning."}
-    )
-    disparity_smoothness: float = field(default=1e-3, metadata={"help": "Edge-aware smoothness weight (EndoDAC 1e-3)."})
-    min_depth: float = field(
-        default=0.1,
-        metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."},
-    )
-    max_depth: float = field(
-        default=150.0,
-        metadata={"help": "Depth range of the disparity parameterisation (model units; depth is up to scale)."},
-    )
-    frame_ids: list[int] = field(
-        default_factory=lambda: [0, -1, 1], metadata={"help": "Target first, then neighbours."}
-    )
-    seed: int = field(default=314, metadata={"help": "Random seed (the reference's 314)."})
-    mixed_precision: Literal["no", "bf16", "fp16"] = field(
-        default="no", metadata={"help": "accelerate mixed precision."}
-    )
-    checkpoint_every: int = field(
-        default=500, metadata={"help": "Write a checkpoint every N steps (and at every epoch end)."}
-    )
-    log_every: int = field(default=50, metadata={"help": "TensorBoard scalars every N steps (images every 4N)."})
-    skip_bad: bool = field(
-        default=False, metadata={"help": "Skip unreadable samples with a warning instead of stopping."}
-    )
-    evaluate: bool = field(default=True, metadata={"help": "Evaluate after training (on/off)."})
-    export: bool = field(default=True, metadata={"help": "Export the adapter after training (on/off)."})
-    resume: bool = field(default=False, metadata={"help": "Continue the run in --output-dir from its last checkpoint."})
+    data: DataOptions = field(default_factory=DataOptions)
+    model: ModelOptions = field(default_factory=ModelOptions)
+    optimisation: OptimisationOptions = field(default_factory=OptimisationOptions)
+    run: RunOptions = field(default_factory=RunOptions)
 
     def __post_init__(self) -> None:
-        hints = get_type_hints(type(self))
-        for f in fields(self):
-            setattr(self, f.name, checked_option(f.name, hints[f.name], getattr(self, f.name)))
-        if self.data not in TRAIN_DATA:
-            raise ValueError(f"--data {self.data} cannot be trained on; choose one of {', '.join(TRAIN_DATA)}.")
-        for name in ("height", "width"):
-            value = getattr(self, name)
-            if value <= 0 or value % PYRAMID:
-                raise ValueError(
-                    f"--{name} {value} must be a positive multiple of {PYRAMID} (the four-scale pyramid and the "
-                    f"ResNet encoders need it); e.g. {max(PYRAMID, round(value / PYRAMID) * PYRAMID)}."
+        for name, cls in GROUPS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise TypeError(
+                    f"TrainConfig.{name} must be {cls.__name__}; build a config from flat options with "
+                    f"TrainConfig.from_dict."
                 )
-        if not self.vit_height:
-            self.vit_height = max(PATCH, round(self.height * 7 / 8 / PATCH) * PATCH)
-        if not self.vit_width:
-            self.vit_width = max(PATCH, round(self.width * 7 / 8 / PATCH) * PATCH)
-        for name in ("vit_height", "vit_width"):
-            value = getattr(self, name)
-            if value % PATCH:
-                raise ValueError(
-                    f"--{name.replace('_', '-')} {value} must be a multiple of the ViT patch size {PATCH}; "
-                    f"e.g. {max(PATCH, round(value / PATCH) * PATCH)}."
-                )
-        if self.frame_ids[:1] != [0] or len(self.frame_ids) < 2:
-            raise ValueError(f"--frame-ids must start with 0 and name at least one neighbour, got {self.frame_ids}.")
-        if self.camera_intrinsics is not None and len(self.camera_intrinsics) != 4:
-            raise ValueError("--camera-intrinsics takes four numbers: fx fy cx cy (normalised by width/height).")
-        for name, low in _COUNTS.items():
-            value = getattr(self, name)
-            if value < low:
-                raise ValueError(f"{_flag(name)} {value} must be {'at least 1' if low else '0 or more'}.")
-        for name in ("lr", "flow_lr", "lr_gamma", "min_depth", "max_depth"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{_flag(name)} {value} must be a positive number.")
-        if not self.weight_decay >= 0:
-            raise ValueError(f"--weight-decay {self.weight_decay} must be 0 or more.")
-        if self.min_depth >= self.max_depth:
-            raise ValueError(f"--min-depth {self.min_depth} must be below --max-depth {self.max_depth}.")
-        if not self.output_dir:
-            self.output_dir = str(Path("runs") / f"endodac-{_dt.datetime.now():%Y%m%d-%H%M%S}")
+        # The ViT's default size follows the frame size: the only default that spans two groups.
+        model, data = self.model, self.data
+        if not model.vit_height:
+            model.vit_height = max(PATCH, round(data.height * 7 / 8 / PATCH) * PATCH)
+        if not model.vit_width:
+            model.vit_width = max(PATCH, round(data.width * 7 / 8 / PATCH) * PATCH)
 
     # ---------------------------------------------------------------------------- files
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """The options by group and attribute (``{"data": {"kind": ...}, "model": {...}, ...}``)."""
         return dataclasses.asdict(self)
+
+    def flat(self) -> dict[str, Any]:
+        """The options by flat name (``{"data": ..., "backbone": ..., "lr": ...}``), as flags and errors name them."""
+        return {name: getattr(getattr(self, group), attribute) for name, (group, attribute) in OPTIONS.items()}
+
+    def with_options(self, **flat: Any) -> "TrainConfig":
+        """A copy with the options named by flat name changed, checked as a new config."""
+        return TrainConfig.from_dict({**self.flat(), **flat})
 
     def save_yaml(self, path: Path | str) -> None:
         Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
-
-    def grouped(self) -> dict[str, dict[str, Any]]:
-        """The options by group (:data:`OPTION_GROUPS`): ``{"data": {...}, "model": {...}, ...}``."""
-        flat = self.to_dict()
-        return {group: {name: flat[name] for name in names} for group, names in OPTION_GROUPS.items()}
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
         """From options flat (``backbone: vits``), by group (``model: {backbone: vits}``) or dotted.
 
-        Dotted keys name the group: ``model.backbone: vits``.
+        Dotted keys name the group: ``model.backbone: vits``. Flat is how ``config.yaml`` and the training
+        checkpoints were written before the groups; they read as they always did.
         """
         values = flatten_options(values)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - known)
+        unknown = sorted(set(values) - set(OPTIONS))
         if unknown:
             raise ValueError(f"unknown training option(s) {unknown}; see python -m endodac_recipe.train --help.")
-        return cls(**values)
+        groups: dict[str, dict[str, Any]] = {group: {} for group in GROUPS}
+        for name, value in values.items():
+            group, attribute = OPTIONS[name]
+            groups[group][attribute] = value
+        return cls(**{group: GROUPS[group](**options) for group, options in groups.items()})
 
     @classmethod
     def from_yaml(cls, path: Path | str) -> "TrainConfig":
@@ -207,24 +129,9 @@ class TrainConfig:
 
     @property
     def run_dir(self) -> Path:
-        return Path(self.output_dir)
+        return Path(self.run.output_dir)
 
 
-#: Integer options and their smallest allowed value.
-_COUNTS: dict[str, int] = {
-    "batch_size": 1,
-    "epochs": 1,
-    "lr_step_epochs": 1,
-    "checkpoint_every": 1,
-    "log_every": 1,
-    "rank": 1,
-    "max_steps": 0,
-    "warmup_steps": 0,
-    "num_workers": 0,
-    "synthetic_frames": 0,
-    "vit_height": 0,
-    "vit_width": 0,
-}
 #: Where a run's options start before YAML and flags override them (``--preset``). The dataclass defaults are
 #: the paper's; the quickstart is synthetic endoscopy, ViT-S, 128×160, a few minutes on 2 CPU cores.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -253,22 +160,21 @@ PRESET_SUMMARIES: dict[str, str] = {
 
 def quickstart_config(**overrides: Any) -> TrainConfig:
     """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 128×160, 60 steps."""
-    return TrainConfig(**{**PRESETS["quickstart"], **overrides})
+    return TrainConfig.from_dict({**PRESETS["quickstart"], **overrides})
 
 
 # ------------------------------------------------------------------------------- command line
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
+def _option_type(name: str) -> Any:
+    group, attribute = OPTIONS[name]
+    return get_type_hints(GROUPS[group])[attribute]
 
 
 def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """One flag per :class:`TrainConfig` field; defaults stay unset so YAML and presets can fill them."""
-    hints = get_type_hints(TrainConfig)
-    by_name = {f.name: f for f in fields(TrainConfig)}
+    """One flag per option (:data:`OPTIONS`), by group; defaults stay unset so YAML and presets can fill them."""
     for title, names in OPTION_GROUPS.items():
         group = parser.add_argument_group(f"{title} options")
         for name in names:
-            _add_option(group, by_name[name], hints[name])
+            _add_option(group, name, option_field(name), _option_type(name))
     # `--resume` as a plain switch too (`--resume` alone means on).
     for action in parser._actions:
         if action.dest == "resume":
@@ -276,26 +182,26 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             action.const = "on"
 
 
-def _add_option(parser: argparse._ActionsContainer, f: dataclasses.Field, kind: Any) -> None:
-    """The flag of one option: on / off for booleans, choices for literals, typed values otherwise."""
+def _add_option(parser: argparse._ActionsContainer, name: str, f: dataclasses.Field, kind: Any) -> None:
+    """The flag of option ``name``: on / off for booleans, choices for literals, typed values otherwise."""
     help_text = f.metadata.get("help", "")
     origin = get_origin(kind)
     if kind is bool:
-        parser.add_argument(_flag(f.name), choices=["on", "off"], default=None, help=help_text + " (on/off)")
+        parser.add_argument(flag(name), choices=["on", "off"], default=None, help=help_text + " (on/off)")
     elif origin is Literal:
-        parser.add_argument(_flag(f.name), choices=list(get_args(kind)), default=None, help=help_text)
-    elif f.name in ("frame_ids",):
-        parser.add_argument(_flag(f.name), type=int, nargs="+", default=None, help=help_text)
-    elif f.name == "camera_intrinsics":
+        parser.add_argument(flag(name), choices=list(get_args(kind)), default=None, help=help_text)
+    elif name == "frame_ids":
+        parser.add_argument(flag(name), type=int, nargs="+", default=None, help=help_text)
+    elif name == "camera_intrinsics":
         parser.add_argument(
-            _flag(f.name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text
+            flag(name), type=float, nargs=4, default=None, metavar=("FX", "FY", "CX", "CY"), help=help_text
         )
     elif kind is int:
-        parser.add_argument(_flag(f.name), type=int, default=None, help=help_text)
+        parser.add_argument(flag(name), type=int, default=None, help=help_text)
     elif kind is float:
-        parser.add_argument(_flag(f.name), type=float, default=None, help=help_text)
+        parser.add_argument(flag(name), type=float, default=None, help=help_text)
     else:
-        parser.add_argument(_flag(f.name), type=str, default=None, help=help_text)
+        parser.add_argument(flag(name), type=str, default=None, help=help_text)
 
 
 def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
@@ -308,16 +214,16 @@ def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
 
     The preset is ``--preset``, else ``paper`` with ``--config``, else ``quickstart`` for synthetic data (the
     no-argument run) and ``paper`` for any other data. ``--resume`` of a run folder without ``--config``
-    starts from the run's own ``config.yaml`` instead (returned as ``"resume"``).
+    starts from the run's own ``config.yaml`` (flat as written before the groups, or by group) instead
+    (returned as ``"resume"``).
     """
-    hints = get_type_hints(TrainConfig)
     given: dict[str, Any] = {}
-    for f in fields(TrainConfig):
-        value = getattr(args, f.name, None)
+    for name in OPTIONS:
+        value = getattr(args, name, None)
         if value is None:
             continue
         # Only boolean options take on / off: `--output-dir off` is a folder named off.
-        given[f.name] = (value == "on") if hints[f.name] is bool else value
+        given[name] = (value == "on") if _option_type(name) is bool else value
     config_file, preset = getattr(args, "config", None), getattr(args, "preset", None)
     if not config_file and given.get("resume") and given.get("output_dir"):
         saved = Path(given["output_dir"]) / "config.yaml"

@@ -1,4 +1,4 @@
-"""Option values of a training configuration: their types checked, YAML read with YAML 1.2 booleans, groups.
+"""Option values of a training configuration: their types checked, YAML read with YAML 1.2 booleans.
 
 Torch-free (``--help`` imports it). :class:`~endodac_recipe.config.TrainConfig` is built from what these give.
 """
@@ -12,86 +12,7 @@ from typing import Any, Literal, get_args, get_origin
 
 import yaml
 
-__all__ = ["OPTION_GROUPS", "OptionTypeError", "checked_option", "flatten_options", "read_options"]
-
-#: The options in four groups: what data and how it is read, the networks, the optimisation, the run folder and
-#: what the run does. ``--help`` shows the flags by group; YAML may be flat or by group (:func:`flatten_options`).
-OPTION_GROUPS: dict[str, tuple[str, ...]] = {
-    "data": (
-        "data",
-        "data_path",
-        "split",
-        "eval_data",
-        "eval_data_path",
-        "synthetic_frames",
-        "height",
-        "width",
-        "frame_ids",
-        "camera_intrinsics",
-        "skip_bad",
-        "num_workers",
-    ),
-    "model": (
-        "backbone",
-        "version",
-        "weights",
-        "pose_weights",
-        "vit_height",
-        "vit_width",
-        "adapter",
-        "rank",
-        "conv_neck",
-        "intrinsics",
-        "lighting",
-        "min_depth",
-        "max_depth",
-        "disparity_smoothness",
-    ),
-    "optimisation": (
-        "epochs",
-        "max_steps",
-        "batch_size",
-        "lr",
-        "flow_lr",
-        "weight_decay",
-        "lr_step_epochs",
-        "lr_gamma",
-        "warmup_steps",
-        "seed",
-        "mixed_precision",
-    ),
-    "run": ("output_dir", "resume", "checkpoint_every", "log_every", "evaluate", "export"),
-}
-
-
-def flatten_options(values: dict[str, Any]) -> dict[str, Any]:
-    """Options by group (a mapping under a group name, or ``group.option`` keys) as flat ``option: value``.
-
-    ``data`` is both a group and an option: a mapping under it is the group, anything else the option.
-    An option under a group it is not in, or given twice, is a ValueError naming it.
-    """
-    flat: dict[str, Any] = {}
-
-    def put(group: str | None, name: str, value: Any) -> None:
-        if group is not None and group in OPTION_GROUPS and name not in OPTION_GROUPS[group]:
-            home = next((g for g, names in OPTION_GROUPS.items() if name in names), None)
-            where = f"it is in {home}" if home else "no group has it"
-            raise ValueError(f"option {group}.{name}: {where}; see python -m endodac_recipe.train --help.")
-        if name in flat:
-            raise ValueError(f"option {name} is given twice (flat and by group); give it once.")
-        flat[name] = value
-
-    for key, value in values.items():
-        group, dot, name = str(key).partition(".")
-        if dot and group in OPTION_GROUPS:
-            put(group, name, value)
-        elif key in OPTION_GROUPS and isinstance(value, dict):
-            for name, item in value.items():
-                put(key, str(name), item)
-        else:
-            put(None, key, value)
-    return flat
-
+__all__ = ["OptionTypeError", "checked_option", "read_options"]
 
 _ON, _OFF = ("on", "true", "yes"), ("off", "false", "no")
 

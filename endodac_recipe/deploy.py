@@ -239,9 +239,9 @@ def export_adapter_onnx(
     described = export_onnx(
         merged,
         out / relative,
-        input_size=(config.height, config.width),
-        min_depth=config.min_depth,
-        max_depth=config.max_depth,
+        input_size=(config.data.height, config.data.width),
+        min_depth=config.model.min_depth,
+        max_depth=config.model.max_depth,
         metadata={"adapter": adapter_name, "run": str(run_dir)},
     )
     return {"path": relative, **described}

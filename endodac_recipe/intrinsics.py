@@ -47,7 +47,7 @@ def run_intrinsics(
         target = batch.frame(0).to(device)
         height, width = target.shape[-2:]
         for f in batch.frame_ids[1:]:
-            K = pose(batch.frame(f).to(device), target).K if config.intrinsics == "learn" else batch.K[:, 0]
+            K = pose(batch.frame(f).to(device), target).K if config.model.intrinsics == "learn" else batch.K[:, 0]
             rows.append(normalise_intrinsics(K.float().cpu().numpy(), width, height))
     mean = np.concatenate(rows).mean(axis=0)
     return [float(v) for v in mean]

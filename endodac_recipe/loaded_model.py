@@ -70,9 +70,9 @@ def model_of_run(system: nn.Module, config: TrainConfig, run_dir: Path) -> Loade
     return LoadedModel(
         depth=system.depth.eval(),
         pose=system.pose.eval(),
-        input_size=(config.height, config.width),
-        min_depth=config.min_depth,
-        max_depth=config.max_depth,
+        input_size=(config.data.height, config.data.width),
+        min_depth=config.model.min_depth,
+        max_depth=config.model.max_depth,
         intrinsics=tuple(intrinsics) if intrinsics else None,
         adapter="default",
         adapters=["default"],

@@ -78,7 +78,7 @@ class Run:
         if not self.is_run():
             raise FileNotFoundError(f"{self.root} is not a training run: {self.config} is missing.")
         config = TrainConfig.from_yaml(self.config)
-        config.resume = False
+        config.run.resume = False
         return config
 
     def evaluation_text(self) -> Optional[str]:
@@ -96,10 +96,10 @@ class Run:
         if self.base_weights.is_file():
             from safetensors.torch import load_file
 
-            net = build_base_depth_net(TrainConfig.from_dict({**config.to_dict(), "weights": ""}))
+            net = build_base_depth_net(config.with_options(weights=""))
             net.load_state_dict(load_file(self.base_weights), strict=True)
             return net
-        if not config.weights:
+        if not config.model.weights:
             raise FileNotFoundError(f"{self.base_weights} is missing and the run names no --weights file.")
         return build_base_depth_net(config)
 
@@ -117,7 +117,9 @@ class Run:
         system = build_system(config, self.load_base_depth_net(config))
         load_trainable_state(system, state["trained"], set(ever_trainable(system)))
         if state.get("phases"):
-            dvlora.PhaseScheduler(system.depth, warmup_steps=config.warmup_steps).load_state_dict(state["phases"])
+            dvlora.PhaseScheduler(system.depth, warmup_steps=config.optimisation.warmup_steps).load_state_dict(
+                state["phases"]
+            )
         return TrainedRun(self, system.eval(), config, int(state["step"])), state
 
 

@@ -268,12 +268,12 @@ class EndoDACSystem(nn.Module):
 # ------------------------------------------------------------------------------------ construction
 def build_base_depth_net(config: TrainConfig) -> DepthNet:
     """The frozen DepthNet of a run: from ``config.weights`` (a local Depth Anything file), or random."""
-    vit_size = (config.vit_height, config.vit_width)
+    vit_size = (config.model.vit_height, config.model.vit_width)
     with torch.random.fork_rng():  # the decoders' (and a random base's) init depend on the run's seed only
-        torch.manual_seed(config.seed)
-        if config.weights:
-            return load_depth_anything(config.weights, version=config.version, vit_size=vit_size)
-        return build_depth_net(config.backbone, config.version, vit_size=vit_size)
+        torch.manual_seed(config.optimisation.seed)
+        if config.model.weights:
+            return load_depth_anything(config.model.weights, version=config.model.version, vit_size=vit_size)
+        return build_depth_net(config.model.backbone, config.model.version, vit_size=vit_size)
 
 
 def adapt_depth_net(net: DepthNet, config: TrainConfig) -> nn.Module:
@@ -282,15 +282,17 @@ def adapt_depth_net(net: DepthNet, config: TrainConfig) -> nn.Module:
     ``"lora"`` is DV-LoRA with u and v fixed at 1 and frozen, i.e. ``W + (alpha/r) B A`` (plain LoRA),
     keeping ConvNeck available for the paper's ablations.
     """
-    if config.adapter == "full":
+    if config.model.adapter == "full":
         return net.requires_grad_(True)
     model = apply_dvlora(
         net,
         dvlora.DVLoraConfig(
-            r=config.rank, warmup_steps=config.warmup_steps, conv_neck_layers=None if config.conv_neck else []
+            r=config.model.rank,
+            warmup_steps=config.optimisation.warmup_steps,
+            conv_neck_layers=None if config.model.conv_neck else [],
         ),
     )
-    if config.adapter == "lora":
+    if config.model.adapter == "lora":
         with torch.no_grad():
             for module in model.modules():
                 if isinstance(module, dvlora.DVLoraLayer):
@@ -310,23 +312,23 @@ def build_system(
     """
     base = base if base is not None else build_base_depth_net(config)
     with torch.random.fork_rng():
-        torch.manual_seed(config.seed + 2)
+        torch.manual_seed(config.optimisation.seed + 2)
         depth = adapt_depth_net(base, config)
-    encoder_weights = config.pose_weights or None
+    encoder_weights = config.model.pose_weights or None
     with torch.random.fork_rng():
-        torch.manual_seed(config.seed + 1)
+        torch.manual_seed(config.optimisation.seed + 1)
         pose = PoseIntrinsicsNet(encoder_weights=encoder_weights)
-        position = OpticalFlowNet(encoder_weights=encoder_weights) if config.lighting else None
-        transform = AppearanceFlowNet(encoder_weights=encoder_weights) if config.lighting else None
+        position = OpticalFlowNet(encoder_weights=encoder_weights) if config.model.lighting else None
+        transform = AppearanceFlowNet(encoder_weights=encoder_weights) if config.model.lighting else None
     return EndoDACSystem(
         depth,
         pose,
         position,
         transform,
-        learn_intrinsics=config.intrinsics == "learn",
-        weights=LossWeights(disparity_smoothness=config.disparity_smoothness),
-        min_depth=config.min_depth,
-        max_depth=config.max_depth,
+        learn_intrinsics=config.model.intrinsics == "learn",
+        weights=LossWeights(disparity_smoothness=config.model.disparity_smoothness),
+        min_depth=config.model.min_depth,
+        max_depth=config.model.max_depth,
         batch_sources=batch_sources,
         channels_last=channels_last,
     )

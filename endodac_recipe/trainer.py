@@ -84,8 +84,12 @@ def build_optimizers(system: EndoDACSystem, config: TrainConfig):
     flow_params = [p for p in system.position.parameters() if p.requires_grad] if system.lighting else []
     flow_ids = {id(p) for p in flow_params}
     main_params = [p for p in system.parameters() if p.requires_grad and id(p) not in flow_ids]
-    main = torch.optim.AdamW(main_params, lr=config.lr, weight_decay=config.weight_decay)
-    flow = torch.optim.AdamW(flow_params, lr=config.flow_lr, weight_decay=config.weight_decay) if flow_params else None
+    main = torch.optim.AdamW(main_params, lr=config.optimisation.lr, weight_decay=config.optimisation.weight_decay)
+    flow = (
+        torch.optim.AdamW(flow_params, lr=config.optimisation.flow_lr, weight_decay=config.optimisation.weight_decay)
+        if flow_params
+        else None
+    )
     return main, flow
 
 
@@ -96,25 +100,25 @@ def prepare_run(config: TrainConfig, run: Run, accelerator: Accelerator) -> tupl
     comes before anything is written, so a refused start leaves the run folder as it was. Returns the
     frozen DepthNet and, on --resume, the checkpoint's content.
     """
-    if run.checkpoint.exists() and not config.resume:
+    if run.checkpoint.exists() and not config.run.resume:
         raise FileExistsError(
             f"{run.root} already holds a training run; pass --resume to continue it or choose another --output-dir."
         )
-    if config.resume and not run.checkpoint.exists():
+    if config.run.resume and not run.checkpoint.exists():
         raise FileNotFoundError(f"--resume: no checkpoint at {run.checkpoint}.")
     state = None
-    if config.resume:
+    if config.run.resume:
         state = read_training_checkpoint(run.checkpoint)
         check_resumed_config(state["config"], config, run.checkpoint)
     # On resume the frozen base is read back, not rebuilt from the seed (another torch could draw differently).
-    base = run.load_base_depth_net(config) if config.resume else build_base_depth_net(config)
+    base = run.load_base_depth_net(config) if config.run.resume else build_base_depth_net(config)
     if accelerator.is_main_process:
         run.root.mkdir(parents=True, exist_ok=True)
         # A process killed while writing leaves its temporary file behind; no writer of this run is alive now.
         for path in (run.checkpoint, run.base_weights):
             remove_stale_temporaries(path)
         config.save_yaml(run.config)
-        if not config.weights and not run.base_weights.exists():
+        if not config.model.weights and not run.base_weights.exists():
             # A random base cannot be rebuilt from a file name: keep it, so export / evaluate find it.
             save_safetensors(run.base_weights, base.state_dict(), metadata={"format": "endodac-depthnet"})
     return base, state
@@ -130,9 +134,9 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, *, quiet: bool = False) -> None:
         self.started = time.perf_counter()
-        self.config, self.run = config, Run(Path(config.output_dir))
+        self.config, self.run = config, Run(Path(config.run.output_dir))
         self.accelerator = Accelerator(
-            mixed_precision=config.mixed_precision,
+            mixed_precision=config.optimisation.mixed_precision,
             # accelerate 1.x ignores Accelerator(split_batches=...): only the data loader configuration splits.
             dataloader_config=DataLoaderConfiguration(split_batches=True),
             kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
@@ -147,19 +151,19 @@ class Trainer:
         self.main_opt, self.flow_opt = build_optimizers(self.system, config)
         self.loader = DataLoader(
             self.dataset,
-            batch_size=config.batch_size,
-            sampler=EpochSampler(len(self.dataset), config.seed),
+            batch_size=config.optimisation.batch_size,
+            sampler=EpochSampler(len(self.dataset), config.optimisation.seed),
             collate_fn=collate_train,
-            num_workers=config.num_workers,
+            num_workers=config.data.num_workers,
             drop_last=True,
         )
         self.steps_per_epoch = len(self.loader)
         if self.steps_per_epoch == 0:
             raise ValueError(
-                f"no full batch of {config.batch_size} in {len(self.dataset)} samples; lower --batch-size."
+                f"no full batch of {config.optimisation.batch_size} in {len(self.dataset)} samples; lower --batch-size."
             )
-        self.total_steps = config.max_steps or self.steps_per_epoch * config.epochs
-        decay = dict(step_size=config.lr_step_epochs, gamma=config.lr_gamma)
+        self.total_steps = config.optimisation.max_steps or self.steps_per_epoch * config.optimisation.epochs
+        decay = dict(step_size=config.optimisation.lr_step_epochs, gamma=config.optimisation.lr_gamma)
         self.main_sched = torch.optim.lr_scheduler.StepLR(self.main_opt, **decay)
         self.flow_sched = torch.optim.lr_scheduler.StepLR(self.flow_opt, **decay) if self.flow_opt is not None else None
         self.step, self.epoch, self.batch_in_epoch = 0, 0, 0
@@ -209,9 +213,9 @@ class Trainer:
             self.flow_opt = accelerator.prepare(self.flow_opt)
         self.system = accelerator.unwrap_model(self.model)
         self.phases = None
-        if self.config.adapter == "dvlora":
+        if self.config.model.adapter == "dvlora":
             self.phases = dvlora.PhaseScheduler(
-                self.system.depth, warmup_steps=self.config.warmup_steps, optimizer=self.main_opt.optimizer
+                self.system.depth, warmup_steps=self.config.optimisation.warmup_steps, optimizer=self.main_opt.optimizer
             )
             if saved is not None:
                 self.phases.load_state_dict(saved["phases"])
@@ -284,12 +288,12 @@ class Trainer:
 
         Images (input, disparity, warped neighbours) go to TensorBoard every fourth time.
         """
-        every = max(1, self.config.log_every)
+        every = max(1, self.config.run.log_every)
         if self.step % every != 0 and self.step != self.total_steps:
             return
         now = time.perf_counter()
         last_time, last_step = self._last_log
-        rate = (self.step - last_step) * self.config.batch_size / max(now - last_time, 1e-9)
+        rate = (self.step - last_step) * self.config.optimisation.batch_size / max(now - last_time, 1e-9)
         self._last_log = (now, self.step)
         self.progress.set_postfix(loss=f"{loss:.4f}", samples_s=f"{rate:.1f}")
         if self.writer is not None:
@@ -308,7 +312,7 @@ class Trainer:
                 epoch_done = self.batch_in_epoch >= self.steps_per_epoch
                 if epoch_done:
                     self.end_epoch()
-                if epoch_done or self.step % max(1, self.config.checkpoint_every) == 0:
+                if epoch_done or self.step % max(1, self.config.run.checkpoint_every) == 0:
                     self.checkpoint()
                 if self.step >= self.total_steps:
                     break
@@ -350,8 +354,8 @@ class Trainer:
         )
         if self.accelerator.is_main_process:
             summary = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(result).items() if k != "system"}
-            summary["depth_net_init"] = self.config.weights or "random"
-            if not self.config.weights:
+            summary["depth_net_init"] = self.config.model.weights or "random"
+            if not self.config.model.weights:
                 summary["note"] = RANDOM_WEIGHTS_NOTE
             self.run.summary.write_text(json.dumps(summary, indent=2))
         return result

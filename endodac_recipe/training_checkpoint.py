@@ -17,6 +17,7 @@ from torch import nn
 
 from endodac_recipe.atomic_files import load_checkpoint
 from endodac_recipe.config import TrainConfig
+from endodac_recipe.config_groups import flatten_options
 from endodac_recipe.system import EndoDACSystem
 
 CHECKPOINT_FORMAT = "endodac-train-checkpoint/1"
@@ -96,8 +97,11 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def check_resumed_config(saved: dict[str, Any], config: TrainConfig, path: Path) -> None:
-    """Refuse to resume with options that change what is trained (the result would not be a continuation)."""
-    current = config.to_dict()
+    """Refuse to resume with options that change what is trained (the result would not be a continuation).
+
+    ``saved`` is the checkpoint's config: by group, or flat as checkpoints written before the groups hold it.
+    """
+    saved, current = flatten_options(saved), config.flat()
     changed = sorted(k for k in current if k not in RESUMABLE_CHANGES and saved.get(k) != current[k])
     if changed:
         details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed[:6])

@@ -33,18 +33,18 @@ class EpochSampler(Sampler[int]):
 
 def resolve_data_path(config: TrainConfig) -> Path:
     """The training data root; the synthetic default is generated on first use."""
-    if config.data == "synthetic":
+    if config.data.kind == "synthetic":
         from endodac_recipe.data.synthetic import MARKER, SyntheticConfig
 
-        root = Path(config.data_path) if config.data_path else None
-        if root is not None and not config.synthetic_frames and (root / MARKER).is_file():
+        root = Path(config.data.data_path) if config.data.data_path else None
+        if root is not None and not config.data.synthetic_frames and (root / MARKER).is_file():
             return root  # a complete synthetic data set, whatever its generator config
-        synthetic = SyntheticConfig(num_frames=config.synthetic_frames) if config.synthetic_frames else None
+        synthetic = SyntheticConfig(num_frames=config.data.synthetic_frames) if config.data.synthetic_frames else None
         # Without --data-path every generator config has its own cache folder (synthetic_cache_root).
         return ensure_synthetic_dataset(root, synthetic)
-    if not config.data_path:
-        raise ValueError(f"--data {config.data} needs --data-path (the data root, video file or frame folder).")
-    path = Path(config.data_path)
+    if not config.data.data_path:
+        raise ValueError(f"--data {config.data.kind} needs --data-path (the data root, video file or frame folder).")
+    path = Path(config.data.data_path)
     if not path.exists():
         raise FileNotFoundError(f"--data-path {path} does not exist.")
     return path
@@ -53,34 +53,36 @@ def resolve_data_path(config: TrainConfig) -> Path:
 def build_training_data(config: TrainConfig, data_path: Path, augment: bool = True) -> TrainFrameDataset:
     """The run's training samples; refuses data that cannot train with these options (K, batch size)."""
     intrinsics = None
-    if config.camera_intrinsics is not None:
-        fx, fy, cx, cy = config.camera_intrinsics
+    if config.data.camera_intrinsics is not None:
+        fx, fy, cx, cy = config.data.camera_intrinsics
         intrinsics = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float32)
     dataset = build_train_dataset(
-        config.data,
+        config.data.kind,
         data_path,
-        height=config.height,
-        width=config.width,
-        frame_ids=tuple(config.frame_ids),
-        split=config.split,
+        height=config.data.height,
+        width=config.data.width,
+        frame_ids=tuple(config.data.frame_ids),
+        split=config.data.split,
         augment=augment,
         intrinsics=intrinsics,
-        skip_bad=config.skip_bad,
-        seed=config.seed,
+        skip_bad=config.data.skip_bad,
+        seed=config.optimisation.seed,
     )
-    if config.intrinsics == "given" and not dataset.intrinsics_known:
+    if config.model.intrinsics == "given" and not dataset.intrinsics_known:
         raise ValueError(
-            f"--intrinsics given, but the {config.data} data at {data_path} has no known intrinsics: pass "
+            f"--intrinsics given, but the {config.data.kind} data at {data_path} has no known intrinsics: pass "
             "--camera-intrinsics FX FY CX CY (normalised), or --intrinsics learn."
         )
-    if len(dataset) < config.batch_size:
-        raise ValueError(f"the training data has {len(dataset)} samples, fewer than --batch-size {config.batch_size}.")
+    if len(dataset) < config.optimisation.batch_size:
+        raise ValueError(
+            f"the training data has {len(dataset)} samples, fewer than --batch-size {config.optimisation.batch_size}."
+        )
     return dataset
 
 
 def evaluation_kind(config: TrainConfig) -> str:
     """The data a run is evaluated on by default: ``--eval-data``, else its training data."""
-    return config.eval_data or config.data
+    return config.data.eval_data or config.data.kind
 
 
 def evaluation_data_path(config: TrainConfig, kind: str) -> Optional[Path]:
@@ -88,8 +90,8 @@ def evaluation_data_path(config: TrainConfig, kind: str) -> Optional[Path]:
 
     None when the run does not say (another kind than it trained or was set to evaluate on).
     """
-    if config.eval_data_path and kind == evaluation_kind(config):
-        return Path(config.eval_data_path)
-    if kind == config.data:
+    if config.data.eval_data_path and kind == evaluation_kind(config):
+        return Path(config.data.eval_data_path)
+    if kind == config.data.kind:
         return resolve_data_path(config)
     return None

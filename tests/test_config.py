@@ -19,19 +19,19 @@ def _config(*argv: str) -> TrainConfig:
 
 def test_on_and_off_are_booleans_only_for_boolean_options() -> None:
     config = _config("--output-dir", "off", "--split", "off", "--lighting", "off", "--conv-neck", "on")
-    assert config.output_dir == "off" and config.split == "off"
-    assert config.lighting is False and config.conv_neck is True
+    assert config.run.output_dir == "off" and config.data.split == "off"
+    assert config.model.lighting is False and config.model.conv_neck is True
 
 
 def test_yaml_on_off_yes_no_stay_text_in_string_options(tmp_path: Path) -> None:
     path = tmp_path / "run.yaml"
     path.write_text("output_dir: yes\nsplit: off\neval_data_path: on\nlighting: off\nconv_neck: no\nexport: yes\nlr: 1e-4\n")
     config = TrainConfig.from_yaml(path)
-    assert (config.output_dir, config.split, config.eval_data_path) == ("yes", "off", "on")
-    assert (config.lighting, config.conv_neck, config.export) == (False, False, True)
-    assert config.lr == pytest.approx(1e-4)  # PyYAML reads 1e-4 (no dot) as text
+    assert (config.run.output_dir, config.data.split, config.data.eval_data_path) == ("yes", "off", "on")
+    assert (config.model.lighting, config.model.conv_neck, config.run.export) == (False, False, True)
+    assert config.optimisation.lr == pytest.approx(1e-4)  # PyYAML reads 1e-4 (no dot) as text
     flags = _config("--config", str(path), "--split", "train")
-    assert flags.output_dir == "yes" and flags.split == "train" and flags.lighting is False
+    assert flags.run.output_dir == "yes" and flags.data.split == "train" and flags.model.lighting is False
     # the saved config reads back as it was written
     config.save_yaml(tmp_path / "saved.yaml")
     again = TrainConfig.from_yaml(tmp_path / "saved.yaml")

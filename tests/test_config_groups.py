@@ -8,23 +8,38 @@ from pathlib import Path
 import pytest
 
 from endodac_recipe.cli.train import build_parser
-from endodac_recipe.config import OPTION_GROUPS, TrainConfig, config_from_arguments, quickstart_config
-from endodac_recipe.config_values import flatten_options
+from endodac_recipe.config import (
+    OPTION_GROUPS,
+    OPTIONS,
+    DataOptions,
+    ModelOptions,
+    TrainConfig,
+    config_from_arguments,
+    quickstart_config,
+)
+from endodac_recipe.config_groups import GROUPS, flatten_options
 
 
 def test_every_option_is_in_exactly_one_group() -> None:
     names = [name for group in OPTION_GROUPS.values() for name in group]
-    assert sorted(names) == sorted(f.name for f in dataclasses.fields(TrainConfig))
+    assert sorted(names) == sorted(OPTIONS) and len(names) == 43
     assert len(names) == len(set(names)) and tuple(OPTION_GROUPS) == ("data", "model", "optimisation", "run")
+    assert tuple(f.name for f in dataclasses.fields(TrainConfig)) == tuple(OPTION_GROUPS)
+    for group, cls in GROUPS.items():  # each group's dataclass holds exactly its options
+        assert [OPTIONS[name] for name in OPTION_GROUPS[group]] == [(group, f.name) for f in dataclasses.fields(cls)]
+    assert OPTIONS["data"] == ("data", "kind") and OPTIONS["backbone"] == ("model", "backbone")
 
 
 def test_grouped_view_holds_every_value_under_its_group() -> None:
     config = quickstart_config(output_dir="out", lr=3e-4)
-    grouped = config.grouped()
+    grouped = config.to_dict()
+    assert isinstance(config.model, ModelOptions) and isinstance(config.data, DataOptions)
     assert grouped["model"]["backbone"] == "vits" and grouped["optimisation"]["lr"] == pytest.approx(3e-4)
-    assert grouped["data"]["data"] == "synthetic" and grouped["run"]["output_dir"] == "out"
-    assert {k: v for group in grouped.values() for k, v in group.items()} == config.to_dict()
-    assert TrainConfig.from_dict(grouped).to_dict() == config.to_dict()
+    assert grouped["data"]["kind"] == "synthetic" and grouped["run"]["output_dir"] == "out"
+    assert config.data.kind == "synthetic" and config.flat()["data"] == "synthetic"
+    by_flat_name = {name: grouped[group][attribute] for name, (group, attribute) in OPTIONS.items()}
+    assert by_flat_name == config.flat() and len(by_flat_name) == sum(len(g) for g in grouped.values())
+    assert TrainConfig.from_dict(grouped) == config == TrainConfig.from_dict(config.flat())
 
 
 def test_yaml_by_group_or_dotted_reads_as_the_flat_yaml(tmp_path: Path) -> None:
@@ -38,7 +53,7 @@ def test_yaml_by_group_or_dotted_reads_as_the_flat_yaml(tmp_path: Path) -> None:
     assert TrainConfig.from_yaml(grouped).to_dict() == expected == TrainConfig.from_yaml(dotted).to_dict()
     # flags still override a grouped file
     args = build_parser().parse_args(["--config", str(grouped), "--backbone", "vitb"])
-    assert config_from_arguments(args).backbone == "vitb"
+    assert config_from_arguments(args).model.backbone == "vitb"
 
 
 def test_an_option_under_the_wrong_group_or_given_twice_is_named() -> None:

@@ -7,7 +7,7 @@ from typing import get_args, get_type_hints
 import pytest
 
 from endodac_recipe.cli.evaluate import build_parser as evaluate_parser
-from endodac_recipe.config import TRAIN_DATA, TrainConfig
+from endodac_recipe.config import TRAIN_DATA, DataOptions, TrainConfig
 from endodac_recipe.data import (
     C3VD_DEPTH_CAP_MM,
     HAMLYN_DEPTH_CAP_MM,
@@ -42,7 +42,7 @@ def test_the_kinds_and_what_each_does() -> None:
 
 
 def test_config_builders_metrics_and_commands_read_the_registry() -> None:
-    assert get_args(get_type_hints(TrainConfig)["data"]) == tuple(DATA_KINDS)
+    assert get_args(get_type_hints(DataOptions)["kind"]) == tuple(DATA_KINDS)
     assert TRAIN_DATA == TRAIN_KINDS
     assert (DEPTH_EVAL_DATA, POSE_EVAL_DATA) == (DEPTH_EVAL_KINDS, POSE_EVAL_KINDS)
     assert DEPTH_CAPS_MM == published_depth_caps()
@@ -74,4 +74,4 @@ def test_a_builder_refuses_the_kinds_the_registry_does_not_give_it(build, kinds,
 def test_training_on_a_kind_without_a_training_builder_is_refused() -> None:
     for name in set(DATA_KINDS) - set(TRAIN_KINDS):
         with pytest.raises(ValueError, match=f"--data {name} cannot be trained on"):
-            TrainConfig(data=name)
+            TrainConfig.from_dict({"data": name})

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from endodac_recipe.cli.train import build_parser, main
-from endodac_recipe.config import PRESETS, TrainConfig, quickstart_config, resolve_arguments
+from endodac_recipe.config import OPTIONS, PRESETS, TrainConfig, quickstart_config, resolve_arguments
+from endodac_recipe.config_groups import option_field
 
 
 def _resolve(*argv: str) -> tuple[TrainConfig, str]:
@@ -16,32 +17,32 @@ def _resolve(*argv: str) -> tuple[TrainConfig, str]:
 
 
 def _options(config: TrainConfig) -> dict:
-    return {k: v for k, v in config.to_dict().items() if k != "output_dir"}
+    return {k: v for k, v in config.flat().items() if k != "output_dir"}
 
 
 def test_no_argument_is_the_quickstart_and_other_data_the_paper() -> None:
     config, preset = _resolve()
     assert preset == "quickstart" and _options(config) == _options(quickstart_config())
-    assert (config.backbone, config.height, config.width, config.max_steps) == ("vits", 128, 160, 60)
+    assert (config.model.backbone, config.data.height, config.data.width, config.optimisation.max_steps) == ("vits", 128, 160, 60)
     config, preset = _resolve("--data", "scared", "--data-path", "x")
-    paper = TrainConfig(data="scared", data_path="x")
+    paper = TrainConfig.from_dict({"data": "scared", "data_path": "x"})
     assert preset == "paper" and _options(config) == _options(paper)
-    assert (config.backbone, config.height, config.epochs, config.warmup_steps) == ("vitb", 256, 20, 5000)
+    assert (config.model.backbone, config.data.height, config.optimisation.epochs, config.optimisation.warmup_steps) == ("vitb", 256, 20, 5000)
 
 
 def test_an_explicit_preset_and_what_overrides_it(tmp_path: Path) -> None:
     config, preset = _resolve("--preset", "paper")
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
-    assert preset == "paper" and config.data == "scared" and config.backbone == defaults["backbone"] == "vitb"
+    defaults = {name: option_field(name).default for name in OPTIONS if option_field(name).default is not dataclasses.MISSING}
+    assert preset == "paper" and config.data.kind == "scared" and config.model.backbone == defaults["backbone"] == "vitb"
     config, preset = _resolve("--preset", "quickstart", "--data", "video", "--data-path", "clip.mp4", "--height", "64")
-    assert preset == "quickstart" and config.data == "video" and config.height == 64 and config.max_steps == 60
+    assert preset == "quickstart" and config.data.kind == "video" and config.data.height == 64 and config.optimisation.max_steps == 60
     yaml = tmp_path / "run.yaml"
     yaml.write_text("width: 96\nmax_steps: 5\n")
     config, preset = _resolve("--config", str(yaml))  # a YAML file starts from the paper's settings, as before
-    assert preset == "paper" and (config.backbone, config.width, config.max_steps) == ("vitb", 96, 5)
+    assert preset == "paper" and (config.model.backbone, config.data.width, config.optimisation.max_steps) == ("vitb", 96, 5)
     config, preset = _resolve("--preset", "quickstart", "--config", str(yaml), "--max-steps", "7")
-    assert preset == "quickstart" and (config.backbone, config.width, config.max_steps) == ("vits", 96, 7)
-    assert set(PRESETS["quickstart"]) <= {f.name for f in dataclasses.fields(TrainConfig)}
+    assert preset == "quickstart" and (config.model.backbone, config.data.width, config.optimisation.max_steps) == ("vits", 96, 7)
+    assert set(PRESETS["quickstart"]) <= set(OPTIONS)
 
 
 def test_a_resumed_run_keeps_its_own_options(tmp_path: Path) -> None:
@@ -49,7 +50,7 @@ def test_a_resumed_run_keeps_its_own_options(tmp_path: Path) -> None:
     run.mkdir()
     quickstart_config(output_dir=str(run), width=96).save_yaml(run / "config.yaml")
     config, preset = _resolve("--output-dir", str(run), "--resume")
-    assert preset == "resume" and config.width == 96 and config.resume is True
+    assert preset == "resume" and config.data.width == 96 and config.run.resume is True
     with pytest.raises(ValueError, match="--preset paper with --resume: a resumed run keeps its own options"):
         _resolve("--output-dir", str(run), "--resume", "--preset", "paper")
 

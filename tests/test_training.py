@@ -14,8 +14,9 @@ import torch
 import yaml
 from safetensors.torch import load_file
 
-from endodac_recipe.atomic_files import load_checkpoint
-from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
+from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint
+from endodac_recipe.cli.train import build_parser as train_parser
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, resolve_arguments
 from endodac_recipe.data.errors import DataError
 from endodac_recipe.run import Run as RunFiles
 from endodac_recipe.run import load_trained_system
@@ -38,7 +39,7 @@ def data(tmp_path_factory) -> Path:
 
 
 def _initial_state(config: TrainConfig) -> dict[str, torch.Tensor]:
-    system = build_system(TrainConfig.from_dict({**config.to_dict(), "resume": False}))
+    system = build_system(config.with_options(resume=False))
     return {k: v.detach().clone() for k, v in system.state_dict().items()}
 
 
@@ -150,9 +151,9 @@ def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path
     assert all(torch.equal(short[k], long[k]) for k in factors), "A and B must stop changing after the warm-up"
     assert all(not torch.equal(short[k], long[k]) for k in vectors), "u and v must train after the warm-up"
     saved = TrainConfig.from_yaml(tmp_path / "long" / "config.yaml")
-    assert saved.max_steps == 8 and saved.warmup_steps == 3 and saved.seed == 7
+    assert saved.optimisation.max_steps == 8 and saved.optimisation.warmup_steps == 3 and saved.optimisation.seed == 7
     short_config = TrainConfig.from_yaml(tmp_path / "short" / "config.yaml")
-    assert short_config.max_steps == 3 and short_config.batch_size == 2 and short_config.height == 64
+    assert short_config.optimisation.max_steps == 3 and short_config.optimisation.batch_size == 2 and short_config.data.height == 64
 
 
 @pytest.fixture(scope="module")
@@ -229,7 +230,7 @@ def test_adapter_config_that_matches_nothing(data: Path, tmp_path: Path) -> None
     from endodac_recipe.system import adapt_depth_net, build_base_depth_net
 
     config = tiny_config(data, tmp_path / "run")
-    config.rank = 0  # past the config's own check, to reach dvlora's
+    config.model.rank = 0  # past the config's own check, to reach dvlora's
     with pytest.raises(ValueError, match="r must be a positive integer"):
         adapt_depth_net(build_base_depth_net(config), config)
     import dvlora
@@ -305,6 +306,28 @@ def test_a_refused_resume_leaves_the_run_folder_untouched(data: Path, tmp_path: 
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
     # so the run's own options still resume it
     assert train(tiny_config(data, run, max_steps=2, resume=True), quiet=True).steps == 2
+
+
+def test_a_run_written_before_the_option_groups_resumes(data: Path, tmp_path: Path) -> None:
+    run = RunFiles(tmp_path / "run")
+    config = tiny_config(data, run.root, max_steps=1)
+    train(config, quiet=True)
+    # as written before the groups: config.yaml and the checkpoint's config both flat (`backbone: vits`)
+    flat = config.flat()
+    assert "backbone" in flat and "model" not in flat
+    run.config.write_text(yaml.safe_dump(flat, sort_keys=False))
+    state = load_checkpoint(run.checkpoint)
+    save_checkpoint(run.checkpoint, {**state, "config": flat})
+    resumed, preset = resolve_arguments(train_parser().parse_args(["--output-dir", str(run.root), "--resume",
+                                                                   "--max-steps", "2"]))
+    assert preset == "resume" and resumed == config.with_options(resume=True, max_steps=2)
+    with pytest.raises(ValueError, match=r"other options \(batch_size: 2 -> 4\)"):
+        train(resumed.with_options(batch_size=4), quiet=True)
+    assert train(resumed, quiet=True).steps == 2
+    # the resumed run writes its config by group, and reads back as the flat one did
+    written = yaml.safe_load(run.config.read_text())
+    assert written["model"]["backbone"] == "vits" and written["data"]["kind"] == "synthetic"
+    assert RunFiles(run.root).read_config() == config.with_options(max_steps=2)
 
 
 def test_stale_temporary_files_are_removed_on_start_and_on_resume(data: Path, tmp_path: Path) -> None:

@@ -46,7 +46,7 @@ def _started_from_random_weights(model: Path) -> bool:
 
     if (model / EXPORT_JSON).is_file():
         return json.loads((model / EXPORT_JSON).read_text())["base"].get("weights") is None
-    return not Run(model).read_config().weights
+    return not Run(model).read_config().model.weights
 
 
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:

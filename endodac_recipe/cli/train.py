@@ -70,10 +70,10 @@ def run(config: TrainConfig, command: Optional[str] = None, quiet: bool = False)
         f"trained {result.steps} steps in {result.seconds:.0f} s; phase {result.phase}; photometric loss "
         f"{result.photometric_start:.4f} -> {result.photometric_end:.4f}"
     )
-    if not config.weights:
+    if not config.model.weights:
         print(RANDOM_WEIGHTS_NOTE)
-    evaluation = _evaluate_after_training(trained, written) if config.evaluate else None
-    if config.export:
+    evaluation = _evaluate_after_training(trained, written) if config.run.evaluate else None
+    if config.run.export:
         _export_after_training(trained, written, evaluation, command)
     print("\nwhere everything went:")
     for name, path in written.items():
@@ -104,7 +104,7 @@ def _evaluate_after_training(trained, written: dict[str, Path]) -> Optional[str]
         root,
         label=root.name,
         meta={"run": str(root)},
-        notes=() if config.weights else (RANDOM_WEIGHTS_NOTE,),
+        notes=() if config.model.weights else (RANDOM_WEIGHTS_NOTE,),
     )
     print(report.markdown)
     written["metrics"] = report.json_path

@@ -97,9 +97,9 @@ def _folder_info(trained: TrainedRun, out: Path, adapter_name: str, include_base
         "format": EXPORT_FORMAT,
         "depth_net": description,
         "base": _export_base(trained.run, config, out, include_base, digest),
-        "input_size": [config.height, config.width],
-        "min_depth": config.min_depth,
-        "max_depth": config.max_depth,
+        "input_size": [config.data.height, config.data.width],
+        "min_depth": config.model.min_depth,
+        "max_depth": config.model.max_depth,
         "adapters": {},
         "merged": {},
         "onnx": {},
@@ -115,7 +115,7 @@ def _write_adapter(trained: TrainedRun, out: Path, adapter_name: str) -> dict[st
     system, config = trained.system, trained.config
     folder = out / "adapters" / adapter_name
     folder.mkdir(parents=True, exist_ok=True)
-    if config.adapter == "full":
+    if config.model.adapter == "full":
         save_safetensors(folder / "depth_net.safetensors", system.depth.state_dict())
     else:
         system.depth.save_pretrained(str(folder), selected_adapters=["default"])
@@ -123,18 +123,18 @@ def _write_adapter(trained: TrainedRun, out: Path, adapter_name: str) -> dict[st
             _flatten_named(folder, "default")
     save_safetensors(folder / "pose_intrinsics.safetensors", system.pose.state_dict())
     return {
-        "kind": config.adapter,
+        "kind": config.model.adapter,
         "path": f"adapters/{adapter_name}",
         "pose": f"adapters/{adapter_name}/pose_intrinsics.safetensors",
         "intrinsics": run_intrinsics(system.pose, config),
-        "input_size": [config.height, config.width],
-        "min_depth": config.min_depth,
-        "max_depth": config.max_depth,
+        "input_size": [config.data.height, config.data.width],
+        "min_depth": config.model.min_depth,
+        "max_depth": config.model.max_depth,
         "run": str(trained.run.root),
         "step": trained.step,
-        "data": config.data,
-        "lighting": config.lighting,
-        "intrinsics_mode": config.intrinsics,
+        "data": config.data.kind,
+        "lighting": config.model.lighting,
+        "intrinsics_mode": config.model.intrinsics,
     }
 
 
@@ -156,7 +156,7 @@ def _base_of(depth: nn.Module) -> DepthNet:
 
 def _base_identity(run: Run, config: TrainConfig) -> str:
     """What identifies the frozen DepthNet of a run: the digest of its saved random base or of its weights."""
-    return weights_digest(run.base_weights if run.base_weights.is_file() else Path(config.weights))
+    return weights_digest(run.base_weights if run.base_weights.is_file() else Path(config.model.weights))
 
 
 def _export_base(run: Run, config: TrainConfig, out: Path, include_base: bool, digest: str) -> dict[str, Any]:
@@ -167,22 +167,24 @@ def _export_base(run: Run, config: TrainConfig, out: Path, include_base: bool, d
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(run.base_weights, target)
         return {"file": "base/depth_net.safetensors", "sha256": digest, "weights": None}
-    weights = Path(config.weights)
+    weights = Path(config.model.weights)
     if include_base:
         if not target.exists():
-            net = load_depth_anything(weights, version=config.version, vit_size=(config.vit_height, config.vit_width))
+            net = load_depth_anything(
+                weights, version=config.model.version, vit_size=(config.model.vit_height, config.model.vit_width)
+            )
             save_safetensors(target, net.state_dict())
         return {
             "file": "base/depth_net.safetensors",
             "sha256": digest,
             "weights": str(weights),
-            "version": config.version,
+            "version": config.model.version,
         }
-    return {"file": None, "sha256": digest, "weights": str(weights.resolve()), "version": config.version}
+    return {"file": None, "sha256": digest, "weights": str(weights.resolve()), "version": config.model.version}
 
 
 def _neck_description(depth: nn.Module, config: TrainConfig) -> Optional[dict[str, Any]]:
-    if config.adapter == "full" or not isinstance(depth, peft.PeftModel):
+    if config.model.adapter == "full" or not isinstance(depth, peft.PeftModel):
         return None
     cfg = depth.peft_config["default"]
     return {

@@ -1,0 +1,255 @@
+"""The training options in four groups: data, model, optimisation and run, each a typed dataclass.
+
+Each group holds its options with their ``help`` text and checks its own values (types, counts, sizes);
+:class:`~endodac_recipe.config.TrainConfig` holds one of each and checks what spans groups. Flags and flat
+YAML keys use the options' flat names (``--backbone``, ``backbone:``); :data:`OPTIONS` maps each flat name to
+its group and attribute (``data`` -> ``("data", "kind")``), and flags, YAML and error messages all go through it.
+Torch-free (``--help`` imports it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, ClassVar, Literal, Optional, get_type_hints
+
+from endodac_recipe.config_values import checked_option
+from endodac_recipe.data_kinds import TRAIN_KINDS
+
+__all__ = [
+    "GROUPS",
+    "OPTIONS",
+    "OPTION_GROUPS",
+    "PATCH",
+    "PYRAMID",
+    "DataOptions",
+    "ModelOptions",
+    "OptimisationOptions",
+    "RunOptions",
+    "flag",
+    "flatten_options",
+    "option_field",
+]
+
+DataKind = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
+#: Patch size of the DINOv2 ViT, and the factor the decoder pyramid needs (4 scales, ResNet strides).
+PATCH, PYRAMID = 14, 32
+
+
+def _option(
+    default: Any = dataclasses.MISSING,
+    text: str = "",
+    *,
+    factory: Any = dataclasses.MISSING,
+    minimum: Optional[int] = None,
+    positive: bool = False,
+    name: Optional[str] = None,
+) -> Any:
+    """A group field: its ``--help`` text, the smallest value it takes or that it must be positive, and its
+    flat option name where that is not the attribute's (``kind`` is ``--data``)."""
+    metadata: dict[str, Any] = {"help": text}
+    if minimum is not None:
+        metadata["minimum"] = minimum
+    if positive:
+        metadata["positive"] = True
+    if name is not None:
+        metadata["option"] = name
+    return field(default=default, default_factory=factory, metadata=metadata)
+
+
+def flag(name: str) -> str:
+    """The flag of flat option ``name``: ``--lr-step-epochs`` for ``lr_step_epochs``."""
+    return "--" + name.replace("_", "-")
+
+
+@dataclass
+class _Group:
+    """The checks every group makes: each value as its option's type, then its minimum or sign."""
+
+    #: The group's name in YAML (``model:``, ``model.backbone``) and in ``--help``.
+    GROUP: ClassVar[str]
+
+    def __post_init__(self) -> None:
+        hints = get_type_hints(type(self))
+        for f in fields(self):
+            setattr(self, f.name, checked_option(_flat_name(f), hints[f.name], getattr(self, f.name)))
+        for f in fields(self):
+            value, low = getattr(self, f.name), f.metadata.get("minimum")
+            if low is not None and not value >= low:
+                raise ValueError(f"{flag(_flat_name(f))} {value} must be {f'at least {low}' if low else '0 or more'}.")
+            if f.metadata.get("positive") and not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{flag(_flat_name(f))} {value} must be a positive number.")
+        self.check()
+
+    def check(self) -> None:
+        """What the group checks beyond each value's type and range."""
+
+
+def _flat_name(f: dataclasses.Field) -> str:
+    return f.metadata.get("option", f.name)
+
+
+@dataclass
+class DataOptions(_Group):
+    """What data a run trains and evaluates on, how large its frames are and how it is read."""
+
+    GROUP: ClassVar[str] = "data"
+    kind: DataKind = _option("scared", "Training data: synthetic, scared, video, folder.", name="data")
+    data_path: str = _option("", "Data root / video / frame folder (synthetic: generated if missing).")
+    split: str = _option("train", "Split file name (synthetic/scared).")
+    eval_data: str = _option("", "Data to evaluate on after training (default: same as --data).")
+    eval_data_path: str = _option("", "Path of --eval-data (default: --data-path).")
+    synthetic_frames: int = _option(0, "Total synthetic frames when generated (0: the generator default).", minimum=0)
+    height: int = _option(256, "Input height (multiple of 32).")
+    width: int = _option(320, "Input width (multiple of 32).")
+    frame_ids: list[int] = _option(factory=lambda: [0, -1, 1], text="Target first, then neighbours.")
+    camera_intrinsics: Optional[list[float]] = _option(None, "Normalised fx fy cx cy for video/folder data.")
+    skip_bad: bool = _option(False, "Skip unreadable samples with a warning instead of stopping.")
+    num_workers: int = _option(2, "DataLoader workers per process.", minimum=0)
+
+    def check(self) -> None:
+        if self.kind not in TRAIN_KINDS:
+            raise ValueError(f"--data {self.kind} cannot be trained on; choose one of {', '.join(TRAIN_KINDS)}.")
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            if value <= 0 or value % PYRAMID:
+                raise ValueError(
+                    f"--{name} {value} must be a positive multiple of {PYRAMID} (the four-scale pyramid and the "
+                    f"ResNet encoders need it); e.g. {max(PYRAMID, round(value / PYRAMID) * PYRAMID)}."
+                )
+        if self.frame_ids[:1] != [0] or len(self.frame_ids) < 2:
+            raise ValueError(f"--frame-ids must start with 0 and name at least one neighbour, got {self.frame_ids}.")
+        if self.camera_intrinsics is not None and len(self.camera_intrinsics) != 4:
+            raise ValueError("--camera-intrinsics takes four numbers: fx fy cx cy (normalised by width/height).")
+
+
+_DEPTH_RANGE = "Depth range of the disparity parameterisation (model units; depth is up to scale)."
+
+
+@dataclass
+class ModelOptions(_Group):
+    """The networks: DepthNet backbone and its weights, the adapter, the intrinsics and lighting modules."""
+
+    GROUP: ClassVar[str] = "model"
+    backbone: Literal["vits", "vitb", "vitl"] = _option("vitb", "DINOv2 ViT size.")
+    version: Literal["v1", "v2"] = _option("v1", "Depth Anything version (which blocks feed the head).")
+    weights: str = _option("", "Local Depth Anything file/folder (.pth, safetensors, HF folder); empty: random init.")
+    pose_weights: str = _option("", "Local ImageNet ResNet-18 state dict for the pose and lighting encoders.")
+    vit_height: int = _option(0, "ViT input height, multiple of 14 (0: 7/8 of --height, 224 for 256).", minimum=0)
+    vit_width: int = _option(0, "ViT input width, multiple of 14 (0: 7/8 of --width, 280 for 320).", minimum=0)
+    adapter: Literal["dvlora", "lora", "full"] = _option(
+        "dvlora", "dvlora, lora (u, v fixed at 1), or full fine-tuning."
+    )
+    rank: int = _option(4, "DV-LoRA / LoRA rank.", minimum=1)
+    conv_neck: bool = _option(True, "ConvNeck blocks after blocks 3, 6, 9, 12 (on/off).")
+    intrinsics: Literal["learn", "given"] = _option("learn", "Learn K with the intrinsics head, or use the data's K.")
+    lighting: bool = _option(True, "AF-SfMLearner optical-flow + appearance-flow modules (on/off).")
+    min_depth: float = _option(0.1, _DEPTH_RANGE, positive=True)
+    max_depth: float = _option(150.0, _DEPTH_RANGE, positive=True)
+    disparity_smoothness: float = _option(1e-3, "Edge-aware smoothness weight (EndoDAC 1e-3).")
+
+    def check(self) -> None:
+        for name in ("vit_height", "vit_width"):
+            value = getattr(self, name)
+            if value % PATCH:
+                raise ValueError(
+                    f"{flag(name)} {value} must be a multiple of the ViT patch size {PATCH}; "
+                    f"e.g. {max(PATCH, round(value / PATCH) * PATCH)}."
+                )
+        if self.min_depth >= self.max_depth:
+            raise ValueError(f"--min-depth {self.min_depth} must be below --max-depth {self.max_depth}.")
+
+
+@dataclass
+class OptimisationOptions(_Group):
+    """How long and how the networks train: epochs and steps, batch, learning rates, warm-up, seed."""
+
+    GROUP: ClassVar[str] = "optimisation"
+    epochs: int = _option(20, "Epochs (the paper: 20).", minimum=1)
+    max_steps: int = _option(0, "Stop after this many optimiser steps (0: run all epochs).", minimum=0)
+    batch_size: int = _option(8, "Global batch size (split across processes).", minimum=1)
+    lr: float = _option(1e-4, "AdamW learning rate of DepthNet + Pose-Intrinsics + appearance flow.", positive=True)
+    flow_lr: float = _option(1e-4, "AdamW learning rate of the optical-flow network.", positive=True)
+    weight_decay: float = _option(0.01, "AdamW weight decay.", minimum=0)
+    lr_step_epochs: int = _option(
+        10, "Step decay: multiply the learning rates by --lr-gamma every N epochs.", minimum=1
+    )
+    lr_gamma: float = _option(0.1, "Step decay factor.", positive=True)
+    warmup_steps: int = _option(
+        5000, "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000).", minimum=0
+    )
+    seed: int = _option(314, "Random seed (the reference's 314).")
+    mixed_precision: Literal["no", "bf16", "fp16"] = _option("no", "accelerate mixed precision.")
+
+
+@dataclass
+class RunOptions(_Group):
+    """The run folder and what the run does: resume, checkpoints, logs, evaluation and export afterwards."""
+
+    GROUP: ClassVar[str] = "run"
+    output_dir: str = _option("", "Run directory (default: runs/endodac-<time>).")
+    resume: bool = _option(False, "Continue the run in --output-dir from its last checkpoint.")
+    checkpoint_every: int = _option(500, "Write a checkpoint every N steps (and at every epoch end).", minimum=1)
+    log_every: int = _option(50, "TensorBoard scalars every N steps (images every 4N).", minimum=1)
+    evaluate: bool = _option(True, "Evaluate after training (on/off).")
+    export: bool = _option(True, "Export the adapter after training (on/off).")
+
+    def check(self) -> None:
+        if not self.output_dir:
+            self.output_dir = str(Path("runs") / f"endodac-{_dt.datetime.now():%Y%m%d-%H%M%S}")
+
+
+#: The groups in the order ``--help`` and ``config.yaml`` show them.
+GROUPS: dict[str, type[_Group]] = {
+    cls.GROUP: cls for cls in (DataOptions, ModelOptions, OptimisationOptions, RunOptions)
+}
+#: The one table of options: flat name (flag, flat YAML key, name in errors) -> (group, attribute).
+OPTIONS: dict[str, tuple[str, str]] = {
+    _flat_name(f): (group, f.name) for group, cls in GROUPS.items() for f in fields(cls)
+}
+#: The flat option names of each group, in ``--help`` order.
+OPTION_GROUPS: dict[str, tuple[str, ...]] = {
+    group: tuple(name for name, (home, _) in OPTIONS.items() if home == group) for group in GROUPS
+}
+
+
+def option_field(name: str) -> dataclasses.Field:
+    """The dataclass field of flat option ``name`` (its help text, its default)."""
+    group, attribute = OPTIONS[name]
+    return next(f for f in fields(GROUPS[group]) if f.name == attribute)
+
+
+def flatten_options(values: dict[str, Any]) -> dict[str, Any]:
+    """Options by group (a mapping under a group name, or ``group.option`` keys) as flat ``option: value``.
+
+    Under a group an option goes by its flat name or its attribute (``data: {kind: video}`` or ``data: {data:
+    video}``). ``data`` is both a group and an option: a mapping under it is the group, anything else the
+    option. An option under a group it is not in, or given twice, is a ValueError naming it.
+    """
+    flat: dict[str, Any] = {}
+
+    def put(group: str | None, name: str, value: Any) -> None:
+        if group is not None:
+            attributes = {attribute: option for option, (home, attribute) in OPTIONS.items() if home == group}
+            name = attributes.get(name, name)
+            if OPTIONS.get(name, (None,))[0] != group:
+                home = OPTIONS[name][0] if name in OPTIONS else None
+                where = f"it is in {home}" if home else "no group has it"
+                raise ValueError(f"option {group}.{name}: {where}; see python -m endodac_recipe.train --help.")
+        if name in flat:
+            raise ValueError(f"option {name} is given twice (flat and by group); give it once.")
+        flat[name] = value
+
+    for key, value in values.items():
+        group, dot, name = str(key).partition(".")
+        if dot and group in GROUPS:
+            put(group, name, value)
+        elif key in GROUPS and isinstance(value, dict):
+            for name, item in value.items():
+                put(key, str(name), item)
+        else:
+            put(None, key, value)
+    return flat
