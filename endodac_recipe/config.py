@@ -16,7 +16,6 @@ from endodac_recipe.config_groups import (
     OPTION_GROUPS,
     OPTIONS,
     PATCH,
-    PYRAMID,
     DataOptions,
     ModelOptions,
     OptimisationOptions,
@@ -27,27 +26,6 @@ from endodac_recipe.config_groups import (
 )
 from endodac_recipe.config_values import OptionTypeError, read_options
 from endodac_recipe.data_kinds import TRAIN_KINDS
-
-__all__ = [
-    "OPTIONS",
-    "OPTION_GROUPS",
-    "PATCH",
-    "PRESETS",
-    "PRESET_SUMMARIES",
-    "PYRAMID",
-    "RANDOM_WEIGHTS_NOTE",
-    "TRAIN_DATA",
-    "DataOptions",
-    "ModelOptions",
-    "OptimisationOptions",
-    "OptionTypeError",
-    "RunOptions",
-    "TrainConfig",
-    "add_config_arguments",
-    "config_from_arguments",
-    "quickstart_config",
-    "resolve_arguments",
-]
 
 #: The kinds ``--data`` may train on (the registry: :mod:`endodac_recipe.data_kinds`).
 TRAIN_DATA: tuple[str, ...] = TRAIN_KINDS
