@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 from torch import Tensor
@@ -28,6 +29,8 @@ __all__ = [
     "build_pose_eval_dataset",
     "build_train_dataset",
 ]
+
+T = TypeVar("T")
 
 
 def _check_kind(kind: str, allowed: tuple[str, ...], what: str) -> None:
@@ -93,12 +96,16 @@ def build_train_dataset(
     )
     if kind in ("synthetic", "scared"):
         _require_root(kind, path)
-        return build_scared_train_dataset(
-            path, options, split=split, splits_dir=splits_dir, intrinsics_from_frame_data=kind == "synthetic"
-        )
+        return _scared_layout(build_scared_train_dataset, kind, path, options, split=split, splits_dir=splits_dir)
     if kind == "video":
         return build_video_train_dataset(path, options, cache_dir=cache_dir)
     return build_folder_train_dataset(path, options)
+
+
+def _scared_layout(make: Callable[..., T], kind: str, path: Path | str, *args: Any, **options: Any) -> T:
+    """``make(path, ...)`` of SCARED-layout data; the synthetic data's K is its frame data's (exact per folder),
+    SCARED's the reference's fixed K."""
+    return make(path, *args, intrinsics_from_frame_data=kind == "synthetic", **options)
 
 
 def _require_root(kind: str, path: Path | str) -> None:
@@ -130,13 +137,8 @@ def build_depth_eval_dataset(
     _check_kind(kind, DEPTH_EVAL_KINDS, "depth evaluation")
     if kind in ("synthetic", "scared"):
         _require_root(kind, path)
-        return ScaredDepthEvalDataset(
-            path,
-            height=height,
-            width=width,
-            split=split,
-            splits_dir=splits_dir,
-            intrinsics_from_frame_data=kind == "synthetic",
+        return _scared_layout(
+            ScaredDepthEvalDataset, kind, path, height=height, width=width, split=split, splits_dir=splits_dir
         )
     if kind == "hamlyn":
         return HamlynDepthEvalDataset(path, height=height, width=width)
@@ -158,11 +160,6 @@ def build_pose_eval_dataset(
     _require_root(kind, path)
     if sequence not in ("sequence1", "sequence2") and not str(sequence).endswith(".txt"):
         raise DataError(f"unknown pose sequence {sequence!r}; use 'sequence1', 'sequence2' or a split file path.")
-    return ScaredPosePairDataset(
-        path,
-        height=height,
-        width=width,
-        sequence=sequence,
-        splits_dir=splits_dir,
-        intrinsics_from_frame_data=kind == "synthetic",
+    return _scared_layout(
+        ScaredPosePairDataset, kind, path, height=height, width=width, sequence=sequence, splits_dir=splits_dir
     )

@@ -220,8 +220,27 @@ class DepthEvalSample:
     name: str
 
 
+class _EvalBatch:
+    """What the evaluation batches share: one name per sample, so the batch size is their count (a plain
+    base: each batch declares ``names`` last among its own fields)."""
+
+    names: list[str]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+def _collate(samples: Sequence, batch: type, what: str, *, stacked: Sequence[str], listed: Sequence[str] = ()):
+    """``batch`` of ``samples``: the fields ``stacked`` as (B, ...) tensors, ``listed`` as lists, the names."""
+    if not samples:
+        raise ValueError(f"{what} got no samples.")
+    values = {name: torch.stack([getattr(s, name) for s in samples]) for name in stacked}
+    values.update({name: [getattr(s, name) for s in samples] for name in listed})
+    return batch(names=[s.name for s in samples], **values)
+
+
 @dataclass
-class DepthEvalBatch:
+class DepthEvalBatch(_EvalBatch):
     """Batched :class:`DepthEvalSample`: image (B, 3, H, W); depth_gt a list of B (H0_i, W0_i) tensors
     (native sizes may differ between sequences, e.g. Hamlyn); names a list of B strings."""
 
@@ -229,19 +248,10 @@ class DepthEvalBatch:
     depth_gt: list[Tensor]
     names: list[str]
 
-    def __len__(self) -> int:
-        return self.image.shape[0]
-
 
 def collate_depth_eval(samples: Sequence[DepthEvalSample]) -> DepthEvalBatch:
     """Stack the images; keep ground truth as a list. Use as ``DataLoader(collate_fn=...)``."""
-    if not samples:
-        raise ValueError("collate_depth_eval got no samples.")
-    return DepthEvalBatch(
-        image=torch.stack([s.image for s in samples]),
-        depth_gt=[s.depth_gt for s in samples],
-        names=[s.name for s in samples],
-    )
+    return _collate(samples, DepthEvalBatch, "collate_depth_eval", stacked=("image",), listed=("depth_gt",))
 
 
 @dataclass
@@ -263,7 +273,7 @@ class PosePairSample:
 
 
 @dataclass
-class PosePairBatch:
+class PosePairBatch(_EvalBatch):
     """Batched :class:`PosePairSample`: target / source (B, 3, H, W), pose_gt (B, 4, 4), names."""
 
     target: Tensor
@@ -271,17 +281,7 @@ class PosePairBatch:
     pose_gt: Tensor
     names: list[str]
 
-    def __len__(self) -> int:
-        return self.target.shape[0]
-
 
 def collate_pose_pairs(samples: Sequence[PosePairSample]) -> PosePairBatch:
     """Stack :class:`PosePairSample` into a :class:`PosePairBatch`."""
-    if not samples:
-        raise ValueError("collate_pose_pairs got no samples.")
-    return PosePairBatch(
-        target=torch.stack([s.target for s in samples]),
-        source=torch.stack([s.source for s in samples]),
-        pose_gt=torch.stack([s.pose_gt for s in samples]),
-        names=[s.name for s in samples],
-    )
+    return _collate(samples, PosePairBatch, "collate_pose_pairs", stacked=("target", "source", "pose_gt"))

@@ -312,7 +312,47 @@ def build_scared_train_dataset(
     )
 
 
-class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
+class _ScaredEvalSplit:
+    """What the SCARED evaluation datasets share: a split opened and every line's files checked up front,
+    the size frames are resized to, the data's K.
+
+    ``what`` names the split in the error that lists missing files; :meth:`_check` says what one line lacks.
+    """
+
+    depth_cap_mm: tuple[float, float] = SCARED_DEPTH_CAP_MM
+
+    def __init__(
+        self,
+        root: Path | str,
+        split: str,
+        *,
+        height: int,
+        width: int,
+        splits_dir: Path | str | None,
+        intrinsics_from_frame_data: bool,
+        what: str,
+    ) -> None:
+        self.root, self.split_file, self.lines = _open_split(root, split, splits_dir)
+        self.height, self.width = int(height), int(width)
+        index = FileIndex()
+        problems = [problem for line in self.lines if (problem := self._check(line, index)) is not None]
+        _split_problems(problems, len(self.lines), f"{what} split {self.split_file}")
+        self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
+
+    def _check(self, line: SplitLine, index: FileIndex) -> str | None:
+        """What ``line`` lacks (a sentence naming the missing file), or None when its files exist."""
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def _frame(self, line: SplitLine, frame: int) -> torch.Tensor:
+        """(3, height, width) float frame ``frame`` of ``line``'s folder, resized (LANCZOS)."""
+        img = load_rgb(image_path(self.root, line.folder, frame, line.side), context=line.source)
+        return pil_to_tensor(resize_lanczos(img, self.height, self.width))
+
+
+class ScaredDepthEvalDataset(_ScaredEvalSplit, Dataset[DepthEvalSample]):
     """Depth evaluation on a SCARED-layout split (default ``test_files.txt``), in split-file order.
 
     The image is resized (LANCZOS) to (height, width); the ground truth is Z of
@@ -324,8 +364,6 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
         normalized_K: the data's normalised K (SCARED default; the synthetic data's own K).
     """
 
-    depth_cap_mm: tuple[float, float] = SCARED_DEPTH_CAP_MM
-
     def __init__(
         self,
         root: Path | str,
@@ -336,23 +374,24 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
         splits_dir: Path | str | None = None,
         intrinsics_from_frame_data: bool = False,
     ) -> None:
-        self.root, self.split_file, self.lines = _open_split(root, split, splits_dir)
-        self.height, self.width = int(height), int(width)
-        index = FileIndex()
-        problems = []
-        for line in self.lines:
-            for p, what in (
-                (image_path(self.root, line.folder, line.frame_index, line.side), "frame"),
-                (scene_points_path(self.root, line.folder, line.frame_index, line.side), "ground truth"),
-            ):
-                if not index.exists(p):
-                    problems.append(f"{line.source}: {line.text!r} needs the {what} {p}, which does not exist.")
-                    break
-        _split_problems(problems, len(self.lines), f"depth evaluation split {self.split_file}")
-        self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
+        super().__init__(
+            root,
+            split,
+            height=height,
+            width=width,
+            splits_dir=splits_dir,
+            intrinsics_from_frame_data=intrinsics_from_frame_data,
+            what="depth evaluation",
+        )
 
-    def __len__(self) -> int:
-        return len(self.lines)
+    def _check(self, line: SplitLine, index: FileIndex) -> str | None:
+        for p, what in (
+            (image_path(self.root, line.folder, line.frame_index, line.side), "frame"),
+            (scene_points_path(self.root, line.folder, line.frame_index, line.side), "ground truth"),
+        ):
+            if not index.exists(p):
+                return f"{line.source}: {line.text!r} needs the {what} {p}, which does not exist."
+        return None
 
     def depth(self, i: int) -> np.ndarray:
         """(H0, W0) float32 ground-truth depth (mm) of sample ``i``, without loading the image resized."""
@@ -378,7 +417,7 @@ class ScaredDepthEvalDataset(Dataset[DepthEvalSample]):
         )
 
 
-class ScaredPosePairDataset(Dataset[PosePairSample]):
+class ScaredPosePairDataset(_ScaredEvalSplit, Dataset[PosePairSample]):
     """Pose evaluation pairs from ``test_files_<sequence>.txt`` (EndoDAC ``evaluate_pose.py``).
 
     Line k gives target = frame k, source = frame k + 1 and the ground truth
@@ -390,8 +429,6 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
         normalized_K: the data's normalised K, for the intrinsics evaluation.
     """
 
-    depth_cap_mm: tuple[float, float] = SCARED_DEPTH_CAP_MM
-
     def __init__(
         self,
         root: Path | str,
@@ -402,44 +439,41 @@ class ScaredPosePairDataset(Dataset[PosePairSample]):
         splits_dir: Path | str | None = None,
         intrinsics_from_frame_data: bool = False,
     ) -> None:
-        self.root, self.split_file, self.lines = _open_split(root, sequence, splits_dir)
-        self.height, self.width = int(height), int(width)
-        index = FileIndex()
-        problems = []
-        poses = []
-        for line in self.lines:
-            k = line.frame_index
-            needed = [
-                image_path(self.root, line.folder, k, line.side),
-                image_path(self.root, line.folder, k + 1, line.side),
-                frame_data_path(self.root, line.folder, k, line.side),
-                frame_data_path(self.root, line.folder, k + 1, line.side),
-            ]
-            missing = [p for p in needed if not index.exists(p)]
-            if missing:
-                problems.append(f"{line.source}: {line.text!r} needs {missing[0]}, which does not exist.")
-                continue
-            pose_a = read_camera_pose(needed[2], context=line.source)
-            pose_b = read_camera_pose(needed[3], context=line.source)
-            poses.append(relative_pose(pose_a, pose_b).astype(np.float32))
-        _split_problems(problems, len(self.lines), f"pose evaluation split {self.split_file}")
-        self.poses_gt = np.stack(poses)
-        self.normalized_K: np.ndarray | None = _eval_K(self.root, self.lines[0], intrinsics_from_frame_data)
+        self._poses: list[np.ndarray] = []  # filled by _check, line by line
+        super().__init__(
+            root,
+            sequence,
+            height=height,
+            width=width,
+            splits_dir=splits_dir,
+            intrinsics_from_frame_data=intrinsics_from_frame_data,
+            what="pose evaluation",
+        )
+        self.poses_gt = np.stack(self._poses)
 
-    def __len__(self) -> int:
-        return len(self.lines)
+    def _check(self, line: SplitLine, index: FileIndex) -> str | None:
+        """What ``line`` lacks; when nothing, its ground-truth pose is read (T_k = P_b P_a^-1)."""
+        k = line.frame_index
+        needed = [
+            image_path(self.root, line.folder, k, line.side),
+            image_path(self.root, line.folder, k + 1, line.side),
+            frame_data_path(self.root, line.folder, k, line.side),
+            frame_data_path(self.root, line.folder, k + 1, line.side),
+        ]
+        missing = [p for p in needed if not index.exists(p)]
+        if missing:
+            return f"{line.source}: {line.text!r} needs {missing[0]}, which does not exist."
+        pose_a = read_camera_pose(needed[2], context=line.source)
+        pose_b = read_camera_pose(needed[3], context=line.source)
+        self._poses.append(relative_pose(pose_a, pose_b).astype(np.float32))
+        return None
 
     def __getitem__(self, i: int) -> PosePairSample:
         line = self.lines[i]
         k = line.frame_index
-
-        def load(frame: int) -> torch.Tensor:
-            img = load_rgb(image_path(self.root, line.folder, frame, line.side), context=line.source)
-            return pil_to_tensor(resize_lanczos(img, self.height, self.width))
-
         return PosePairSample(
-            target=load(k),
-            source=load(k + 1),
+            target=self._frame(line, k),
+            source=self._frame(line, k + 1),
             pose_gt=torch.from_numpy(self.poses_gt[i].copy()),
             name=f"{line.folder} {k}",
         )
