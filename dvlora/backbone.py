@@ -101,7 +101,6 @@ def _pair(value: object) -> tuple[int, int]:
 
 
 def _timm_layout(path: str, module: nn.Module, family: Family) -> ViTBackbone | None:
-    blocks = tuple(module.blocks)
     conv = _unwrap(module.patch_embed.proj)
     if not isinstance(conv, nn.Conv2d):
         return None
@@ -109,17 +108,15 @@ def _timm_layout(path: str, module: nn.Module, family: Family) -> ViTBackbone | 
     # insists on its one img_size (strict_img_size, which it checks itself and then floors).
     embed = module.patch_embed
     checks = not getattr(embed, "dynamic_img_pad", False) and not getattr(embed, "strict_img_size", False)
-    return ViTBackbone(
-        family=family,
-        path=path,
-        module=module,
-        block_paths=tuple(_join(path, f"blocks.{i}") for i in range(len(blocks))),
-        blocks=blocks,
-        num_prefix_tokens=int(module.num_prefix_tokens),
-        patch_conv=conv,
-        embed_dim=int(module.embed_dim),
-        block_container="blocks",
-        patch_size=_pair(module.patch_embed.patch_size),
+    return _numbered_blocks(
+        family,
+        path,
+        module,
+        "blocks",
+        int(module.num_prefix_tokens),
+        conv,
+        int(module.embed_dim),
+        _pair(module.patch_embed.patch_size),
         image_check=embed if checks else None,
     )
 
@@ -202,18 +199,45 @@ def _as_hf_dinov3(path: str, module: nn.Module) -> ViTBackbone | None:
 def _hf_backbone(family: str, path: str, module: nn.Module, conv: nn.Conv2d, container: str) -> ViTBackbone:
     """A transformers ViT whose blocks are ``<container>.layer.<i>`` (Dinov2: ``encoder``, DINOv3: ``model``)."""
     config = module.config
-    layers = tuple(getattr(module, container).layer)
+    prefix_tokens = 1 + int(getattr(config, "num_register_tokens", 0) or 0)
+    return _numbered_blocks(
+        family,
+        path,
+        module,
+        f"{container}.layer",
+        prefix_tokens,
+        conv,
+        int(config.hidden_size),
+        _pair(config.patch_size),
+    )
+
+
+def _numbered_blocks(
+    family: Family,
+    path: str,
+    module: nn.Module,
+    container: str,
+    prefix_tokens: int,
+    conv: nn.Conv2d,
+    embed_dim: int,
+    patch_size: tuple[int, int],
+    image_check: nn.Module | None = None,
+) -> ViTBackbone:
+    """The backbone whose blocks are the module list at ``container`` (``blocks``, ``encoder.layer``),
+    numbered ``<container>.<i>``; PEFT's ``layers_pattern`` is the container's last name."""
+    blocks = tuple(module.get_submodule(container))
     return ViTBackbone(
         family=family,
         path=path,
         module=module,
-        block_paths=tuple(_join(path, f"{container}.layer.{i}") for i in range(len(layers))),
-        blocks=layers,
-        num_prefix_tokens=1 + int(getattr(config, "num_register_tokens", 0) or 0),
+        block_paths=tuple(_join(path, f"{container}.{i}") for i in range(len(blocks))),
+        blocks=blocks,
+        num_prefix_tokens=prefix_tokens,
         patch_conv=conv,
-        embed_dim=int(config.hidden_size),
-        block_container="layer",
-        patch_size=_pair(config.patch_size),
+        embed_dim=embed_dim,
+        block_container=container.rsplit(".", 1)[-1],
+        patch_size=patch_size,
+        image_check=image_check,
     )
 
 
