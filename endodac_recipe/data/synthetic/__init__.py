@@ -43,46 +43,11 @@ camera k+1. Data sets are cached per config (:func:`synthetic_cache_root`).
 
 from __future__ import annotations
 
-from .configs import (
-    DEFAULT_SCENES,
-    SCENE_STYLES,
-    LightConfig,
-    SurfaceConfig,
-    SyntheticConfig,
-    TextureConfig,
-    TrajectoryConfig,
-)
-from .dataset import (
-    MARKER,
-    GenerationReport,
-    default_synthetic_root,
-    ensure_synthetic_dataset,
-    generate_synthetic_dataset,
-    scene_seed,
-    sequence_layout,
-    synthetic_cache_root,
-)
-from .domains import SYNTHETIC_DOMAINS, synthetic_domain
-from .scene import RenderedFrame, SyntheticScene
+# The package exports its modules' public names, each module's `__all__`, so they are listed once, there.
+from . import configs, dataset, domains, scene
+from .configs import *  # noqa: F403
+from .dataset import *  # noqa: F403
+from .domains import *  # noqa: F403
+from .scene import *  # noqa: F403
 
-__all__ = [
-    "DEFAULT_SCENES",
-    "MARKER",
-    "SCENE_STYLES",
-    "SYNTHETIC_DOMAINS",
-    "GenerationReport",
-    "LightConfig",
-    "RenderedFrame",
-    "SurfaceConfig",
-    "SyntheticConfig",
-    "SyntheticScene",
-    "TextureConfig",
-    "TrajectoryConfig",
-    "default_synthetic_root",
-    "ensure_synthetic_dataset",
-    "generate_synthetic_dataset",
-    "scene_seed",
-    "sequence_layout",
-    "synthetic_cache_root",
-    "synthetic_domain",
-]
+__all__ = configs.__all__ + dataset.__all__ + domains.__all__ + scene.__all__
