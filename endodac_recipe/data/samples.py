@@ -100,7 +100,20 @@ def intrinsics_pyramid(
 
 
 @dataclass
-class TrainSample:
+class _TrainFrames:
+    """What a training sample and a batch of them both hold: the frames (as given and jittered), K and
+    inverse K per scale, whether K is known; a sample without a batch axis, a batch with one."""
+
+    frame_ids: tuple[int, ...]
+    color: Tensor
+    color_aug: Tensor
+    K: Tensor
+    inv_K: Tensor
+    intrinsics_known: bool
+
+
+@dataclass
+class TrainSample(_TrainFrames):
     """One training sample: a target frame and its temporal neighbours.
 
     Attributes:
@@ -117,27 +130,15 @@ class TrainSample:
         name: e.g. ``"dataset1/keyframe1 12"`` (folder and 1-based frame index).
     """
 
-    frame_ids: tuple[int, ...]
-    color: Tensor
-    color_aug: Tensor
-    K: Tensor
-    inv_K: Tensor
-    intrinsics_known: bool
     index: int
     name: str
 
 
 @dataclass
-class TrainBatch:
+class TrainBatch(_TrainFrames):
     """A batch of :class:`TrainSample`: color / color_aug (B, F, 3, H, W), K / inv_K (B, S, 4, 4),
     index (B,) int64, names list of B strings; frame_ids and intrinsics_known shared by the batch."""
 
-    frame_ids: tuple[int, ...]
-    color: Tensor
-    color_aug: Tensor
-    K: Tensor
-    inv_K: Tensor
-    intrinsics_known: bool
     index: Tensor
     names: list[str]
 
