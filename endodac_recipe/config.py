@@ -79,14 +79,16 @@ class TrainConfig:
         return TrainConfig.from_dict({**self.flat(), **flat})
 
     def save_yaml(self, path: Path | str) -> None:
-        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+        """Write the options flat, by their flag names in group order: a user edits the file or adds a key
+        (``max_steps: 3``) the way flags name options, and ``--config`` reads it back."""
+        Path(path).write_text(yaml.safe_dump(self.flat(), sort_keys=False))
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":
         """From options flat (``backbone: vits``), by group (``model: {backbone: vits}``) or dotted.
 
-        Dotted keys name the group: ``model.backbone: vits``. Flat is how ``config.yaml`` and the training
-        checkpoints were written before the groups; they read as they always did.
+        Dotted keys name the group: ``model.backbone: vits``. Flat is how ``config.yaml`` is written, and how
+        the training checkpoints were written before the groups.
         """
         values = flatten_options(values)
         unknown = sorted(set(values) - set(OPTIONS))

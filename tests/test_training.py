@@ -324,10 +324,13 @@ def test_a_run_written_before_the_option_groups_resumes(data: Path, tmp_path: Pa
     with pytest.raises(ValueError, match=r"other options \(batch_size: 2 -> 4\)"):
         train(resumed.with_options(batch_size=4), quiet=True)
     assert train(resumed, quiet=True).steps == 2
-    # the resumed run writes its config by group, and reads back as the flat one did
+    # the resumed run writes config.yaml flat and its checkpoint's config by group; both read back alike
     written = yaml.safe_load(run.config.read_text())
-    assert written["model"]["backbone"] == "vits" and written["data"]["kind"] == "synthetic"
+    assert written["backbone"] == "vits" and written["data"] == "synthetic" and "model" not in written
+    saved = load_checkpoint(run.checkpoint)["config"]
+    assert saved["model"]["backbone"] == "vits" and saved["data"]["kind"] == "synthetic"
     assert RunFiles(run.root).read_config() == config.with_options(max_steps=2)
+    assert TrainConfig.from_dict(saved) == RunFiles(run.root).read_config().with_options(resume=True)
 
 
 def test_stale_temporary_files_are_removed_on_start_and_on_resume(data: Path, tmp_path: Path) -> None:
