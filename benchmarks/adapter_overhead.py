@@ -82,7 +82,10 @@ def infer_fn(
     forward = forward or model.forward_features
 
     def run() -> None:
-        with torch.no_grad(), autocast(x.device, dtype):  # not inference_mode: compiled graphs may not run on inference tensors
+        with (
+            torch.no_grad(),
+            autocast(x.device, dtype),
+        ):  # not inference_mode: compiled graphs may not run on inference tensors
             forward(x)
 
     return run
@@ -115,8 +118,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     parser.add_argument("--dtype", choices=sorted(DTYPES), default="fp32", help="bf16: autocast around forward passes")
-    parser.add_argument("--size", nargs=2, type=int, default=[HEIGHT, WIDTH], metavar=("H", "W"),
-                        help="input size, multiples of 14 (default %(default)s)")
+    parser.add_argument(
+        "--size",
+        nargs=2,
+        type=int,
+        default=[HEIGHT, WIDTH],
+        metavar=("H", "W"),
+        help="input size, multiples of 14 (default %(default)s)",
+    )
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
     parser.add_argument("--compile-only", action="store_true", help="run only the torch.compile rows")
     args = parser.parse_args()
@@ -125,16 +134,20 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    print(f"# adapter_overhead on {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, device {device}, {args.dtype}"
-          + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
+    print(
+        f"# adapter_overhead on {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, device {device}, {args.dtype}"
+        + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else "")
+    )
     x = torch.randn(BATCH, 3, height, width, device=device)
     if args.compile_only:
         compile_rows(x, args, device)
         return
 
     frozen = vit("vit_small_patch14_dinov2", device).requires_grad_(False)
-    lora = get_peft_model(vit("vit_small_patch14_dinov2", device), LoraConfig(r=4, lora_alpha=4, target_modules=["fc1", "fc2"]))
+    lora = get_peft_model(
+        vit("vit_small_patch14_dinov2", device), LoraConfig(r=4, lora_alpha=4, target_modules=["fc1", "fc2"])
+    )
     dv_config = dict(r=4, target_modules=["fc1", "fc2"], conv_neck_layers=[])
     dv_lora_phase = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**dv_config))
     dv_vector_phase = get_peft_model(vit("vit_small_patch14_dinov2", device), dvlora.DVLoraConfig(**dv_config))
@@ -159,7 +172,9 @@ def main() -> None:
         print(f"  ratio {name} / frozen base   = {t[name] / t['frozen base (input grad)']:.3f}  (target <= 1.05)")
 
     base_s = vit("vit_small_patch14_dinov2", device)
-    merged_s = get_peft_model(copy.deepcopy(base_s), dvlora.DVLoraConfig(init_weights=False, **dv_config)).merge_and_unload()
+    merged_s = get_peft_model(
+        copy.deepcopy(base_s), dvlora.DVLoraConfig(init_weights=False, **dv_config)
+    ).merge_and_unload()
     base_b = vit("vit_base_patch14_dinov2", device)
     merged_b = get_peft_model(
         copy.deepcopy(base_b), dvlora.DVLoraConfig(r=4, init_weights=False, conv_neck_layers=[2, 5, 8, 11])
@@ -174,7 +189,9 @@ def main() -> None:
     print(f"\nInference, {height}x{width}, batch {BATCH} (median of {args.repeats}):")
     for name, value in t.items():
         print(f"  {name:32s} {value * 1000:8.1f} ms")
-    print(f"  ratio ViT-S merged / base            = {t['ViT-S merged DV-LoRA'] / t['ViT-S base']:.3f}  (target <= 1.01)")
+    print(
+        f"  ratio ViT-S merged / base            = {t['ViT-S merged DV-LoRA'] / t['ViT-S base']:.3f}  (target <= 1.01)"
+    )
     print(
         f"  ratio ViT-B merged + ConvNeck / base = {t['ViT-B merged DV-LoRA + ConvNeck'] / t['ViT-B base']:.3f}"
         "  (target <= 1.05)"
@@ -209,7 +226,9 @@ def compile_rows(x: torch.Tensor, args: argparse.Namespace, device: torch.device
     print(f"\n(inference graph compiled in {time.perf_counter() - start:.0f} s)")
     t = measure(
         {"eager": infer_fn(served, x), "compiled": infer_fn(served, x, forward=compiled_infer)},
-        args.repeats, args.warmup, device,
+        args.repeats,
+        args.warmup,
+        device,
     )
     print(f"ViT-S/14 + DV-LoRA + ConvNeck inference (unmerged), {HEIGHT}x{WIDTH}, batch {BATCH}:")
     for name, value in t.items():

@@ -24,7 +24,12 @@ from endodac_recipe.data import SyntheticConfig, build_train_dataset, collate_tr
 def samples_per_second(dataset, *, batch_size: int, workers: int, batches: int) -> float:
     """Samples/s over ``batches`` batches after one warm-up batch (worker start-up excluded)."""
     loader = DataLoader(
-        dataset, batch_size=batch_size, shuffle=True, num_workers=workers, collate_fn=collate_train, drop_last=True,
+        dataset,
+        batch_size=batch_size,
+        shuffle=True,
+        num_workers=workers,
+        collate_fn=collate_train,
+        drop_last=True,
         persistent_workers=workers > 0,
     )
     it = iter(loader)

@@ -88,15 +88,24 @@ def merged_endodac(net: DepthNet) -> DepthNet:
     return merged.eval()
 
 
-def onnxruntime_table(encoders: list[str], sizes: list[tuple[int, int]], vit_size: tuple[int, int], batch: int,
-                      rounds: int, warmup: int, clock: Callable[[], float]) -> None:
+def onnxruntime_table(
+    encoders: list[str],
+    sizes: list[tuple[int, int]],
+    vit_size: tuple[int, int],
+    batch: int,
+    rounds: int,
+    warmup: int,
+    clock: Callable[[], float],
+) -> None:
     """Print PyTorch eager against onnxruntime (CPU provider) for the merged DepthNet, interleaved, per encoder and size.
 
     Both sides compute the same thing: the scale-0 disparity and its depth for (batch, 3, H, W) frames.
     """
     from endodac_recipe.deploy import DeployableDepthNet, OnnxDepthNet, export_onnx
 
-    print(f"\nmerged EndoDAC, scale 0 + depth: PyTorch eager vs onnxruntime (CPU provider, {torch.get_num_threads()} threads)")
+    print(
+        f"\nmerged EndoDAC, scale 0 + depth: PyTorch eager vs onnxruntime (CPU provider, {torch.get_num_threads()} threads)"
+    )
     header = f"{'encoder':<8}{'input':>10}{'PyTorch eager ms':>19}{'onnxruntime ms':>18}{'ratio':>8}"
     print(header)
     print("-" * len(header))
@@ -112,10 +121,13 @@ def onnxruntime_table(encoders: list[str], sizes: list[tuple[int, int]], vit_siz
                 images = torch.rand(batch, 3, *size)
                 array = images.numpy()
                 with torch.inference_mode():
-                    pt, ort = _interleaved([lambda: eager(images), lambda: runtime.run(array)], rounds=rounds,
-                                           warmup=warmup, clock=clock)
-            print(f"{encoder:<8}{'x'.join(map(str, size)):>10}{pt.median_ms:>13.1f} ±{pt.iqr_ms:<4.1f}"
-                  f"{ort.median_ms:>12.1f} ±{ort.iqr_ms:<4.1f}{ort.median_ms / pt.median_ms:>7.2f}x")
+                    pt, ort = _interleaved(
+                        [lambda: eager(images), lambda: runtime.run(array)], rounds=rounds, warmup=warmup, clock=clock
+                    )
+            print(
+                f"{encoder:<8}{'x'.join(map(str, size)):>10}{pt.median_ms:>13.1f} ±{pt.iqr_ms:<4.1f}"
+                f"{ort.median_ms:>12.1f} ±{ort.iqr_ms:<4.1f}{ort.median_ms / pt.median_ms:>7.2f}x"
+            )
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -142,7 +154,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--no-onnxruntime", action="store_true", help="skip the onnxruntime table")
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    parser.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32", help="bf16: autocast around the forward passes")
+    parser.add_argument(
+        "--dtype", choices=["fp32", "bf16"], default="fp32", help="bf16: autocast around the forward passes"
+    )
     args = parser.parse_args(argv)
     if args.device == "cuda" and args.clock == "process":
         parser.error("--clock process measures CPU time; use --clock wall with --device cuda")
@@ -173,7 +187,9 @@ def main(argv: list[str] | None = None) -> None:
         images = torch.rand(args.batch, 3, *vit_size, device=device)
         cases = [("x".join(map(str, vit_size)), images)]
         if args.endodac_input is not None:
-            cases.append(("x".join(map(str, args.endodac_input)), torch.rand(args.batch, 3, *args.endodac_input, device=device)))
+            cases.append(
+                ("x".join(map(str, args.endodac_input)), torch.rand(args.batch, 3, *args.endodac_input, device=device))
+            )
         with torch.inference_mode(), torch.autocast(device.type, dtype=dtype, enabled=dtype is not None):
             for label, endodac_images in cases:
                 da, ed, ed0 = _interleaved(

@@ -57,8 +57,16 @@ from endodac_recipe.models import load_depth_anything, parameter_breakdown  # no
 from endodac_recipe.relative_depth import align_disparity_to_depth  # noqa: E402
 from endodac_recipe.trainer import train  # noqa: E402
 
-VARIANTS = ("constant", "zero_shot", "full", "lora", "dvlora", "endodac", "endodac_no_lighting",
-            "endodac_given_intrinsics")
+VARIANTS = (
+    "constant",
+    "zero_shot",
+    "full",
+    "lora",
+    "dvlora",
+    "endodac",
+    "endodac_no_lighting",
+    "endodac_given_intrinsics",
+)
 TRAINED = VARIANTS[2:]
 #: Where the paper's expectation is tested with more than one seed (when the preset has several). The
 #: zero_shot row trains nothing, so a training seed cannot change it: its only source of variation is the
@@ -89,9 +97,15 @@ class Preset:
 PRESETS: dict[str, Preset] = {
     # A few minutes on 2 CPU cores: proves the pipeline, not the paper.
     "smoke": Preset(
-        foundation=FoundationConfig(height=64, width=96, frames=90, steps=12, pose_steps=6, batch_size=4,
-                                    checkpoint_every=50),
-        target_frames=90, steps=3, batch_size=2, lr=2e-4, seeds=(0,), num_workers=0,
+        foundation=FoundationConfig(
+            height=64, width=96, frames=90, steps=12, pose_steps=6, batch_size=4, checkpoint_every=50
+        ),
+        target_frames=90,
+        steps=3,
+        batch_size=2,
+        lr=2e-4,
+        seeds=(0,),
+        num_workers=0,
         notes="pipeline check only; numbers mean nothing at 3 steps",
     ),
     # 96x128 frames (the ViT at 84x112), 60 steps per trained row. Measured on 2 shared CPU cores: foundation
@@ -99,13 +113,30 @@ PRESETS: dict[str, Preset] = {
     # them 1.3 s; see benchmarks/README.md.
     "cpu": Preset(
         foundation=FoundationConfig(height=96, width=128, frames=480, steps=500, pose_steps=120, batch_size=8),
-        target_frames=300, steps=60, batch_size=4, lr=2e-4, seeds=(0, 1),
+        target_frames=300,
+        steps=60,
+        batch_size=4,
+        lr=2e-4,
+        seeds=(0, 1),
     ),
     # The paper's sizes for one GPU: ViT-B at 224x280 (frames 256x320), thousands of steps.
     "gpu": Preset(
-        foundation=FoundationConfig(encoder="vitb", height=256, width=320, frames=6000, steps=8000,
-                                    pose_steps=2000, batch_size=16, checkpoint_every=500),
-        target_frames=2400, steps=4000, batch_size=8, lr=1e-4, seeds=(0, 1), num_workers=4,
+        foundation=FoundationConfig(
+            encoder="vitb",
+            height=256,
+            width=320,
+            frames=6000,
+            steps=8000,
+            pose_steps=2000,
+            batch_size=16,
+            checkpoint_every=500,
+        ),
+        target_frames=2400,
+        steps=4000,
+        batch_size=8,
+        lr=1e-4,
+        seeds=(0, 1),
+        num_workers=4,
         mixed_precision="bf16",
     ),
 }
@@ -117,25 +148,46 @@ def row_name(variant: str, preset: Preset, seed: int) -> str:
     return f"{variant}-s{seed}-{preset.steps}steps" if variant in TRAINED else f"{variant}-s{seed}"
 
 
-def row_config(variant: str, preset: Preset, foundation: Foundation, target: Path, run_dir: Path, seed: int) -> TrainConfig:
+def row_config(
+    variant: str, preset: Preset, foundation: Foundation, target: Path, run_dir: Path, seed: int
+) -> TrainConfig:
     """The training options of a trained row: everything equal but what the variant names."""
     f = foundation.config
     values: dict[str, Any] = dict(
-        output_dir=str(run_dir), data="synthetic", data_path=str(target), backbone=f.encoder, version=f.version,
-        weights=str(foundation.weights), pose_weights=str(foundation.pose_weights), height=f.height, width=f.width,
-        epochs=10_000, max_steps=preset.steps, lr_step_epochs=10_000, batch_size=preset.batch_size,
-        num_workers=preset.num_workers, lr=preset.lr, flow_lr=preset.lr,
-        warmup_steps=max(1, round(WARMUP_FRACTION * preset.steps)), seed=seed, mixed_precision=preset.mixed_precision,
-        checkpoint_every=max(preset.steps, 1), log_every=max(1, preset.steps // 10), evaluate=False, export=False,
+        output_dir=str(run_dir),
+        data="synthetic",
+        data_path=str(target),
+        backbone=f.encoder,
+        version=f.version,
+        weights=str(foundation.weights),
+        pose_weights=str(foundation.pose_weights),
+        height=f.height,
+        width=f.width,
+        epochs=10_000,
+        max_steps=preset.steps,
+        lr_step_epochs=10_000,
+        batch_size=preset.batch_size,
+        num_workers=preset.num_workers,
+        lr=preset.lr,
+        flow_lr=preset.lr,
+        warmup_steps=max(1, round(WARMUP_FRACTION * preset.steps)),
+        seed=seed,
+        mixed_precision=preset.mixed_precision,
+        checkpoint_every=max(preset.steps, 1),
+        log_every=max(1, preset.steps // 10),
+        evaluate=False,
+        export=False,
     )
-    values.update({
-        "full": dict(adapter="full"),
-        "lora": dict(adapter="lora"),
-        "dvlora": dict(conv_neck=False),
-        "endodac": {},
-        "endodac_no_lighting": dict(lighting=False),
-        "endodac_given_intrinsics": dict(intrinsics="given"),
-    }[variant])
+    values.update(
+        {
+            "full": dict(adapter="full"),
+            "lora": dict(adapter="lora"),
+            "dvlora": dict(conv_neck=False),
+            "endodac": {},
+            "endodac_no_lighting": dict(lighting=False),
+            "endodac_given_intrinsics": dict(intrinsics="given"),
+        }[variant]
+    )
     return TrainConfig.from_dict(values)
 
 
@@ -155,13 +207,19 @@ def _inference_ms(predict, frame: torch.Tensor, repeats: int = 5) -> float:
     return 1000 * statistics.median(times)
 
 
-def _untrained_row(variant: str, foundation: Foundation, target: Path, frame: torch.Tensor,
-                   gt: np.ndarray) -> dict[str, Any]:
+def _untrained_row(
+    variant: str, foundation: Foundation, target: Path, frame: torch.Tensor, gt: np.ndarray
+) -> dict[str, Any]:
     f = foundation.config
     net = load_depth_anything(foundation.weights, version=f.version, vit_size=f.vit_size).eval()
     summaries = zero_shot_summaries(net, target, f.height, f.width)
-    row: dict[str, Any] = {"variant": variant, "ate": None, "intrinsics_error_pct": None, "trainable_params": 0,
-                           "train_ms_per_step": None}
+    row: dict[str, Any] = {
+        "variant": variant,
+        "ate": None,
+        "intrinsics_error_pct": None,
+        "trainable_params": 0,
+        "train_ms_per_step": None,
+    }
     if variant == "zero_shot":
         # The affine-invariant protocol (scale and shift aligned), the favourable one for this row; EndoDAC's
         # median scaling is kept beside it.
@@ -181,8 +239,9 @@ def _untrained_row(variant: str, foundation: Foundation, target: Path, frame: to
     return row
 
 
-def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
-                 frame: torch.Tensor) -> dict[str, Any]:
+def _trained_row(
+    variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int, frame: torch.Tensor
+) -> dict[str, Any]:
     config = row_config(variant, preset, foundation, target, out / "runs" / row_name(variant, preset, seed), seed)
     result = train(config, quiet=True)
     model = model_of_run(result.system, config, result.run_dir)
@@ -198,18 +257,34 @@ def _trained_row(variant: str, preset: Preset, foundation: Foundation, target: P
     def predict(x):
         return 1.0 / predict_scaled_disparity(model, x)
 
-    return {"variant": variant, **depth.errors.to_dict(), "ate": float(np.mean(ate)) if ate else None,
-            "intrinsics_error_pct": dict(zip(INTRINSICS, k.percentage_error)) if k and k.percentage_error and
-            config.model.intrinsics == "learn" else None,
-            "learned_intrinsics": dict(zip(INTRINSICS, k.mean)) if k else None,
-            "trainable_params": int(trainable), "train_ms_per_step": 1000 * result.seconds / max(1, result.steps),
-            "steps": result.steps, "photometric_start": result.photometric_start,
-            "photometric_end": result.photometric_end,
-            "inference_ms_per_frame": _inference_ms(predict, frame), "depth_map": _depth_maps(predict, frame).tolist()}
+    return {
+        "variant": variant,
+        **depth.errors.to_dict(),
+        "ate": float(np.mean(ate)) if ate else None,
+        "intrinsics_error_pct": dict(zip(INTRINSICS, k.percentage_error))
+        if k and k.percentage_error and config.model.intrinsics == "learn"
+        else None,
+        "learned_intrinsics": dict(zip(INTRINSICS, k.mean)) if k else None,
+        "trainable_params": int(trainable),
+        "train_ms_per_step": 1000 * result.seconds / max(1, result.steps),
+        "steps": result.steps,
+        "photometric_start": result.photometric_start,
+        "photometric_end": result.photometric_end,
+        "inference_ms_per_frame": _inference_ms(predict, frame),
+        "depth_map": _depth_maps(predict, frame).tolist(),
+    }
 
 
-def run_row(variant: str, preset: Preset, foundation: Foundation, target: Path, out: Path, seed: int,
-            frame: torch.Tensor, gt: np.ndarray) -> dict[str, Any]:
+def run_row(
+    variant: str,
+    preset: Preset,
+    foundation: Foundation,
+    target: Path,
+    out: Path,
+    seed: int,
+    frame: torch.Tensor,
+    gt: np.ndarray,
+) -> dict[str, Any]:
     """One row for one seed, reused from ``out/rows`` when it already finished."""
     path = out / "rows" / f"{row_name(variant, preset, seed)}.json"
     if path.is_file():
@@ -265,11 +340,15 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     for row in result["rows"]:
         k = row.get("intrinsics_error_pct") or {}
-        cells = [row["variant"], *(_cell(row, m) for m in METRICS), _cell(row, "ate", 4),
-                 *(f"{k[n]:.1f}" if n in k else "-" for n in INTRINSICS),
-                 f"{row['trainable_params'] / 1e6:.2f}" if row.get("trainable_params") else "0",
-                 _cell(row, "train_ms_per_step", 0),
-                 _cell(row, "inference_ms_per_frame", 1) if row["variant"] != "constant" else "-"]
+        cells = [
+            row["variant"],
+            *(_cell(row, m) for m in METRICS),
+            _cell(row, "ate", 4),
+            *(f"{k[n]:.1f}" if n in k else "-" for n in INTRINSICS),
+            f"{row['trainable_params'] / 1e6:.2f}" if row.get("trainable_params") else "0",
+            _cell(row, "train_ms_per_step", 0),
+            _cell(row, "inference_ms_per_frame", 1) if row["variant"] != "constant" else "-",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", result["protocol"], "", "## The paper's expectations", ""]
     lines += [f"- {status}: {text}" for text, status in result["expectations"]]
@@ -281,7 +360,11 @@ def _ordering(rows: dict[str, dict[str, Any]], better: str, worse: str, text: st
     have a seed std and their difference is smaller than the larger std (the seeds cannot tell them apart)."""
     a, b = rows[better], rows[worse]
     spread = max(a.get("abs_rel_std") or 0.0, b.get("abs_rel_std") or 0.0)
-    if a.get("abs_rel_std") is not None and b.get("abs_rel_std") is not None and abs(a["abs_rel"] - b["abs_rel"]) < spread:
+    if (
+        a.get("abs_rel_std") is not None
+        and b.get("abs_rel_std") is not None
+        and abs(a["abs_rel"] - b["abs_rel"]) < spread
+    ):
         return text, "within the seed spread"
     return text, "holds" if a["abs_rel"] < b["abs_rel"] else "does not hold"
 
@@ -303,12 +386,18 @@ def expectations(rows: dict[str, dict[str, Any]]) -> list[tuple[str, str]]:
     k = (rows.get("endodac") or {}).get("intrinsics_error_pct")
     if k:
         worst = max(k.values())
-        checks.append((f"endodac's learned intrinsics within 5 % of the truth (worst {worst:.1f} %)",
-                       "holds" if worst < 5.0 else "does not hold"))
+        checks.append(
+            (
+                f"endodac's learned intrinsics within 5 % of the truth (worst {worst:.1f} %)",
+                "holds" if worst < 5.0 else "does not hold",
+            )
+        )
     return checks
 
 
-def figure(path: Path, frame: torch.Tensor, gt: np.ndarray, maps: dict[str, np.ndarray], rows: list[dict[str, Any]]) -> None:
+def figure(
+    path: Path, frame: torch.Tensor, gt: np.ndarray, maps: dict[str, np.ndarray], rows: list[dict[str, Any]]
+) -> None:
     """One target test frame, its ground truth, each row's depth (median-scaled to the GT); Abs Rel per row."""
     import matplotlib
 
@@ -321,8 +410,9 @@ def figure(path: Path, frame: torch.Tensor, gt: np.ndarray, maps: dict[str, np.n
     for row in rows:
         d = np.asarray(maps[row["variant"]], dtype=np.float64)
         if d.shape != gt.shape:
-            d = torch.nn.functional.interpolate(torch.from_numpy(d)[None, None], size=gt.shape, mode="bilinear",
-                                                align_corners=False)[0, 0].numpy()
+            d = torch.nn.functional.interpolate(
+                torch.from_numpy(d)[None, None], size=gt.shape, mode="bilinear", align_corners=False
+            )[0, 0].numpy()
         d = d * np.median(gt[valid]) / max(np.median(d[valid]), 1e-12)
         panels.append((f"{row['variant']}\nAbs Rel {row['abs_rel']:.3f}", d))
     cols = 5
@@ -369,8 +459,9 @@ def retime_inference(output: Path, preset: Preset, repeats: int = 20) -> dict[st
 
     f = preset.foundation
     foundation = build_foundation(output / "foundation", f, progress=False)
-    test = ScaredDepthEvalDataset(output / "target", height=f.height, width=f.width, split="test",
-                                  intrinsics_from_frame_data=True)
+    test = ScaredDepthEvalDataset(
+        output / "target", height=f.height, width=f.width, split="test", intrinsics_from_frame_data=True
+    )
     frame = test[0].image[None]
     predictors: dict[Path, Any] = {}
     for path in sorted((output / "rows").glob("*.json")):
@@ -404,8 +495,14 @@ def output_stem(steps: Optional[int]) -> str:
     return "paper_tables" if steps is None else f"paper_tables-{steps}steps"
 
 
-def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, seeds: Optional[tuple[int, ...]] = None,
-        progress: bool = True, steps: Optional[int] = None) -> dict[str, Any]:
+def run(
+    preset_name: str,
+    output: Path,
+    variants: tuple[str, ...] = VARIANTS,
+    seeds: Optional[tuple[int, ...]] = None,
+    progress: bool = True,
+    steps: Optional[int] = None,
+) -> dict[str, Any]:
     """Build or reuse every part and write the three files; returns the JSON content.
 
     ``steps`` replaces the preset's step budget of the trained rows (warm-up scaled with it).
@@ -420,8 +517,9 @@ def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, se
     output.mkdir(parents=True, exist_ok=True)
     foundation = build_foundation(output / "foundation", preset.foundation, progress=progress)
     f = preset.foundation
-    target_config = synthetic_domain("target", num_frames=preset.target_frames, width=f.width, height=f.height,
-                                     seed=preset.target_seed)
+    target_config = synthetic_domain(
+        "target", num_frames=preset.target_frames, width=f.width, height=f.height, seed=preset.target_seed
+    )
     target = ensure_synthetic_dataset(output / "target", target_config)
     test = ScaredDepthEvalDataset(target, height=f.height, width=f.width, split="test", intrinsics_from_frame_data=True)
     sample = test[0]
@@ -431,8 +529,9 @@ def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, se
         for seed in variant_seeds:
             if progress:
                 print(f"[{time.perf_counter() - start:7.0f} s] {variant} (seed {seed})", flush=True)
-            per_variant.setdefault(variant, []).append(run_row(variant, preset, foundation, target, output, seed, sample.image,
-                                                                 sample.depth_gt.numpy()))
+            per_variant.setdefault(variant, []).append(
+                run_row(variant, preset, foundation, target, output, seed, sample.image, sample.depth_gt.numpy())
+            )
     rows = [aggregate(v, runs) for v, runs in per_variant.items()]
     maps = {v: np.asarray(runs[0]["depth_map"]) for v, runs in per_variant.items()}
     protocol = DepthProtocol("synthetic", "test", *test.depth_cap_mm).describe()
@@ -442,11 +541,18 @@ def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, se
         "minutes": (time.perf_counter() - start) / 60,
         "steps": preset.steps,
         "seeds": list(seeds),
-        "foundation": {"config": foundation.config.to_dict(), "source_zero_shot": foundation.source_zero_shot,
-                       "source_floor": foundation.source_floor, "minutes": foundation.seconds / 60,
-                       "file": foundation.weights.name},
-        "target": {"config": target_config.to_dict(), "frames_test": len(test),
-                   "description": _describe_target(target_config, foundation)},
+        "foundation": {
+            "config": foundation.config.to_dict(),
+            "source_zero_shot": foundation.source_zero_shot,
+            "source_floor": foundation.source_floor,
+            "minutes": foundation.seconds / 60,
+            "file": foundation.weights.name,
+        },
+        "target": {
+            "config": target_config.to_dict(),
+            "frames_test": len(test),
+            "description": _describe_target(target_config, foundation),
+        },
         "protocol": "Depth: " + protocol + "; the zero_shot row instead aligns its affine-invariant disparity in scale "
         "and shift (least squares) before inverting (its median-scaled figures are under 'median_scaled'). "
         "ATE: 5-frame snippets, mean over the two target pose sequences.",
@@ -462,8 +568,10 @@ def run(preset_name: str, output: Path, variants: tuple[str, ...] = VARIANTS, se
 
 def _describe_target(target, foundation: Foundation) -> str:
     s = foundation.config.source_config()
-    return (f"{target.num_frames} frames; intrinsics fx {target.fx:.3f} fy {target.fy:.3f} cx {target.cx:.3f} "
-            f"cy {target.cy:.3f} (source: {s.fx:.3f} {s.fy:.3f} {s.cx:.3f} {s.cy:.3f}).")
+    return (
+        f"{target.num_frames} frames; intrinsics fx {target.fx:.3f} fy {target.fy:.3f} cx {target.cx:.3f} "
+        f"cy {target.cy:.3f} (source: {s.fx:.3f} {s.fy:.3f} {s.cx:.3f} {s.cy:.3f})."
+    )
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -472,18 +580,26 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--output", required=True, type=Path, help="Folder for the foundation, data, runs and tables.")
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="Training seeds (default: the preset's).")
-    parser.add_argument("--steps", type=int, default=None,
-                        help="Steps per trained row instead of the preset's (its rows are kept beside the preset's).")
-    parser.add_argument("--retime", action="store_true",
-                        help="re-time the inference of every finished row side by side, then write the tables")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="Steps per trained row instead of the preset's (its rows are kept beside the preset's).",
+    )
+    parser.add_argument(
+        "--retime",
+        action="store_true",
+        help="re-time the inference of every finished row side by side, then write the tables",
+    )
     args = parser.parse_args(argv)
     if args.steps is not None and args.steps < 1:
         parser.error(f"--steps must be >= 1, got {args.steps}")
     if args.retime:  # inference does not depend on the step budget: the preset's foundation and rows suffice
         for name, ms in retime_inference(args.output, PRESETS[args.preset]).items():
             print(f"{name}: {ms:.1f} ms/frame")
-    result = run(args.preset, args.output, tuple(args.variants), tuple(args.seeds) if args.seeds else None,
-                 steps=args.steps)
+    result = run(
+        args.preset, args.output, tuple(args.variants), tuple(args.seeds) if args.seeds else None, steps=args.steps
+    )
     print(markdown(result))
     print(f"wrote {args.output / output_stem(args.steps)}.json, .md and .png")
     return 0

@@ -63,6 +63,7 @@ def _worker(spec: dict) -> None:
     from endodac_recipe.config import quickstart_config
     from endodac_recipe.data.samples import TrainBatch
     from endodac_recipe.system import build_system
+
     try:
         from endodac_recipe.trainer import build_optimizers
     except ImportError:  # a --baseline-tree from before the trainer module (e.g. 4c8c4d6)
@@ -73,7 +74,9 @@ def _worker(spec: dict) -> None:
     device = torch.device(spec["device"])
     dtype = torch.bfloat16 if spec["dtype"] == "bf16" else None
     clock = time.process_time if spec["clock"] == "process" else time.perf_counter
-    config = quickstart_config(output_dir="unused", lighting=spec["lighting"], warmup_steps=10**6, **CONFIGS[spec["config"]])
+    config = quickstart_config(
+        output_dir="unused", lighting=spec["lighting"], warmup_steps=10**6, **CONFIGS[spec["config"]]
+    )
     torch.manual_seed(0)
     options = dict(spec["options"])
     foreach = options.pop("foreach", None)
@@ -88,10 +91,13 @@ def _worker(spec: dict) -> None:
     frame_ids = tuple(data.frame_ids)
     frames = len(frame_ids)
     color = torch.rand(b, frames, 3, h, w, device=device)
-    K = torch.tensor([[0.82 * w, 0, 0.5 * w, 0], [0, 1.02 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]], device=device)
+    K = torch.tensor(
+        [[0.82 * w, 0, 0.5 * w, 0], [0, 1.02 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]], device=device
+    )
     K = K.expand(b, 4, 4, 4).clone()
-    batch = TrainBatch(frame_ids, color, (color * 1.1).clamp(0, 1), K, torch.linalg.inv(K), True,
-                       torch.arange(b), [""] * b)
+    batch = TrainBatch(
+        frame_ids, color, (color * 1.1).clamp(0, 1), K, torch.linalg.inv(K), True, torch.arange(b), [""] * b
+    )
 
     def sync() -> None:
         if device.type == "cuda":
@@ -156,8 +162,16 @@ def _worker(spec: dict) -> None:
             else:
                 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
             alone = _networks_alone(system, batch, autocast, clock, sync)
-            print(json.dumps({"peak_mib": peak, "forward_in_step": {k: v / max(steps, 1) for k, v in forward_time.items()},
-                              "alone": alone}), flush=True)
+            print(
+                json.dumps(
+                    {
+                        "peak_mib": peak,
+                        "forward_in_step": {k: v / max(steps, 1) for k, v in forward_time.items()},
+                        "alone": alone,
+                    }
+                ),
+                flush=True,
+            )
             return
 
 
@@ -174,7 +188,9 @@ def _networks_alone(system, batch, autocast, clock, sync) -> dict[str, list[floa
         "depth": (lambda: system.depth(target_aug, mode="multiscale").disparities),
         "pose": lambda: (system.pose(src, tgt).T,),
         "position": (lambda: system.position(src, tgt).flow) if system.lighting else None,
-        "transform": (lambda: system.transform(src, torch.cat([target] * n)).appearance_flow) if system.lighting else None,
+        "transform": (lambda: system.transform(src, torch.cat([target] * n)).appearance_flow)
+        if system.lighting
+        else None,
     }
     out: dict[str, list[float]] = {}
     system.train()
@@ -207,7 +223,11 @@ class Worker:
         env = {**os.environ, "PYTHONPATH": str(tree)}
         self.proc = subprocess.Popen(
             [sys.executable, str(Path(__file__).resolve()), "--worker", json.dumps(spec)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=str(tree),
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=str(tree),
         )
         self.times: list[float] = []
 
@@ -252,12 +272,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     parser.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32", help="bf16: autocast around both stages")
     parser.add_argument("--compare-dtypes", action="store_true", help="run the default variant in fp32 and in bf16")
-    parser.add_argument("--clock", choices=["wall", "process"], default="wall",
-                        help="process: the worker's CPU time (steadier on a shared CPU with --threads 1)")
-    parser.add_argument("--baseline-tree", type=Path, default=None,
-                        help="another source tree (e.g. a worktree of an earlier commit) timed as the baseline")
-    parser.add_argument("--variants", default="all", choices=["all", "default", "lighting-on"],
-                        help="default: only this tree's default (and the baseline tree)")
+    parser.add_argument(
+        "--clock",
+        choices=["wall", "process"],
+        default="wall",
+        help="process: the worker's CPU time (steadier on a shared CPU with --threads 1)",
+    )
+    parser.add_argument(
+        "--baseline-tree",
+        type=Path,
+        default=None,
+        help="another source tree (e.g. a worktree of an earlier commit) timed as the baseline",
+    )
+    parser.add_argument(
+        "--variants",
+        default="all",
+        choices=["all", "default", "lighting-on"],
+        help="default: only this tree's default (and the baseline tree)",
+    )
     parser.add_argument("--markdown", type=Path, default=None, help="also write the table to this file")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -272,9 +304,20 @@ def main(argv: list[str] | None = None) -> None:
         if not (args.baseline_tree / "endodac_recipe" / "system.py").is_file():
             parser.error(f"--baseline-tree {args.baseline_tree} holds no endodac_recipe/system.py")
         for lighting in (True, False) if args.variants == "all" else (True,):
-            plan.append((f"baseline tree {args.baseline_tree.name}" + ("" if lighting else ", lighting off"),
-                         args.baseline_tree, dict(common, options={}, lighting=lighting, dtype=args.dtype)))
-    chosen = VARIANTS_HERE if args.variants == "all" else VARIANTS_HERE[:1] if args.variants == "default" else VARIANTS_HERE[:4]
+            plan.append(
+                (
+                    f"baseline tree {args.baseline_tree.name}" + ("" if lighting else ", lighting off"),
+                    args.baseline_tree,
+                    dict(common, options={}, lighting=lighting, dtype=args.dtype),
+                )
+            )
+    chosen = (
+        VARIANTS_HERE
+        if args.variants == "all"
+        else VARIANTS_HERE[:1]
+        if args.variants == "default"
+        else VARIANTS_HERE[:4]
+    )
     for label, options, lighting in chosen:
         plan.append((label, HERE, dict(common, options=options, lighting=lighting, dtype=args.dtype)))
     if args.compare_dtypes:
@@ -282,9 +325,12 @@ def main(argv: list[str] | None = None) -> None:
         plan.append((f"default, {other}", HERE, dict(common, options={}, lighting=True, dtype=other)))
 
     cfg = CONFIGS[args.config]
-    print(f"# train_step: {args.config} ({cfg['backbone']}, {cfg['height']}x{cfg['width']}, batch {cfg['batch_size']}), "
-          f"{args.device}, {args.dtype}, {args.threads or 'default'} threads, {args.clock} clock, "
-          f"median of {args.repeats} interleaved steps after {args.warmup} warm-up; {_versions()}", flush=True)
+    print(
+        f"# train_step: {args.config} ({cfg['backbone']}, {cfg['height']}x{cfg['width']}, batch {cfg['batch_size']}), "
+        f"{args.device}, {args.dtype}, {args.threads or 'default'} threads, {args.clock} clock, "
+        f"median of {args.repeats} interleaved steps after {args.warmup} warm-up; {_versions()}",
+        flush=True,
+    )
     workers = []
     for label, tree, spec in plan:
         # built one at a time: construction is not timed, and peak memory stays per variant
@@ -299,14 +345,18 @@ def main(argv: list[str] | None = None) -> None:
     lines = ["| variant | median step | speed-up vs first | peak memory |", "|---|---|---|---|"]
     for worker, median, report in zip(workers, medians, reports):
         lines.append(f"| {worker.label} | {median:.3f} s | {medians[0] / median:.2f}× | {report['peak_mib']:.0f} MiB |")
-    lines += ["", "| variant | " + " | ".join(f"{n} fwd in step / alone fwd+bwd" for n in NETWORKS) + " |",
-              "|---|" + "---|" * len(NETWORKS)]
+    lines += [
+        "",
+        "| variant | " + " | ".join(f"{n} fwd in step / alone fwd+bwd" for n in NETWORKS) + " |",
+        "|---|" + "---|" * len(NETWORKS),
+    ]
     for worker, report in zip(workers, reports):
         cells = []
         for name in NETWORKS:
             alone = report["alone"].get(name)
-            cells.append("—" if alone is None else
-                         f"{report['forward_in_step'][name]:.3f} / {alone[0]:.3f}+{alone[1]:.3f} s")
+            cells.append(
+                "—" if alone is None else f"{report['forward_in_step'][name]:.3f} / {alone[0]:.3f}+{alone[1]:.3f} s"
+            )
         lines.append(f"| {worker.label} | " + " | ".join(cells) + " |")
     table = "\n".join(lines)
     print(table)

@@ -61,8 +61,15 @@ def constant_floor_by_hand(data_path: Path, *, height: int, width: int, split: s
         g = gt[(gt > low) & (gt < high)]
         p = np.full_like(g, np.median(g))
         ratio = np.maximum(g / p, p / g)
-        rows.append([np.mean(np.abs(g - p) / g), np.mean((g - p) ** 2 / g), np.sqrt(np.mean((g - p) ** 2)),
-                     np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)), *(np.mean(ratio < 1.25**k) for k in (1, 2, 3))])
+        rows.append(
+            [
+                np.mean(np.abs(g - p) / g),
+                np.mean((g - p) ** 2 / g),
+                np.sqrt(np.mean((g - p) ** 2)),
+                np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)),
+                *(np.mean(ratio < 1.25**k) for k in (1, 2, 3)),
+            ]
+        )
     mean = np.mean(rows, axis=0)
     return dict(zip(("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"), (float(v) for v in mean)))
 
@@ -70,7 +77,9 @@ def constant_floor_by_hand(data_path: Path, *, height: int, width: int, split: s
 def no_traceback_one_line(stderr: str) -> str:
     """The last non-empty line of a command's stderr, after checking that it printed no traceback."""
     assert "Traceback" not in stderr, stderr[-3000:]
-    lines = [line for line in stderr.splitlines() if line.strip() and "Warning" not in line and not line.startswith(" ")]
+    lines = [
+        line for line in stderr.splitlines() if line.strip() and "Warning" not in line and not line.startswith(" ")
+    ]
     assert lines, "the command printed no error"
     return lines[-1]
 

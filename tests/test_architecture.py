@@ -25,8 +25,10 @@ def function_lengths(source: str) -> dict[str, int]:
             if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 lines = child.end_lineno - child.lineno + 1
                 first = child.body[0]
-                if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(
-                    first.value.value, str
+                if (
+                    isinstance(first, ast.Expr)
+                    and isinstance(first.value, ast.Constant)
+                    and isinstance(first.value.value, str)
                 ):
                     lines -= first.end_lineno - first.lineno + 1
                 lengths[prefix + child.name] = lines
@@ -41,7 +43,9 @@ def function_lengths(source: str) -> dict[str, int]:
 
 
 def test_function_lengths_counts_lines_without_the_docstring() -> None:
-    source = 'def f(x):\n    """Doc\n    more."""\n    y = x\n    return y\n\n\nclass A:\n    def g(self):\n        pass\n'
+    source = (
+        'def f(x):\n    """Doc\n    more."""\n    y = x\n    return y\n\n\nclass A:\n    def g(self):\n        pass\n'
+    )
     assert function_lengths(source) == {"f": 3, "A.g": 2}
 
 

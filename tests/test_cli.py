@@ -49,8 +49,9 @@ def test_endodac_without_or_with_an_unknown_command_is_refused(capsys: pytest.Ca
 @pytest.mark.parametrize("command", COMMANDS)
 def test_each_subcommand_help_answers_under_both_names(command: str) -> None:
     # The console script's entry, as pip would call it, and the `-m` form the README uses.
-    console = _python("-c", "import sys; from endodac_recipe.cli import main; sys.exit(main(sys.argv[1:]))",
-                      command, "--help")
+    console = _python(
+        "-c", "import sys; from endodac_recipe.cli import main; sys.exit(main(sys.argv[1:]))", command, "--help"
+    )
     module = _python("-m", f"endodac_recipe.{command}", "--help")
     assert console.returncode == 0 and module.returncode == 0, console.stderr + module.stderr
     assert console.stdout.startswith(f"usage: endodac {command}")

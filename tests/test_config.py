@@ -25,7 +25,9 @@ def test_on_and_off_are_booleans_only_for_boolean_options() -> None:
 
 def test_yaml_on_off_yes_no_stay_text_in_string_options(tmp_path: Path) -> None:
     path = tmp_path / "run.yaml"
-    path.write_text("output_dir: yes\nsplit: off\neval_data_path: on\nlighting: off\nconv_neck: no\nexport: yes\nlr: 1e-4\n")
+    path.write_text(
+        "output_dir: yes\nsplit: off\neval_data_path: on\nlighting: off\nconv_neck: no\nexport: yes\nlr: 1e-4\n"
+    )
     config = TrainConfig.from_yaml(path)
     assert (config.run.output_dir, config.data.split, config.data.eval_data_path) == ("yes", "off", "on")
     assert (config.model.lighting, config.model.conv_neck, config.run.export) == (False, False, True)
@@ -49,7 +51,9 @@ def test_yaml_on_off_yes_no_stay_text_in_string_options(tmp_path: Path) -> None:
         ("adapter: lora2\n", r"option adapter: expected one of dvlora, lora, full, got 'lora2'"),
     ],
 )
-def test_a_wrong_type_in_the_yaml_names_the_file_the_option_and_the_type(tmp_path: Path, text: str, message: str) -> None:
+def test_a_wrong_type_in_the_yaml_names_the_file_the_option_and_the_type(
+    tmp_path: Path, text: str, message: str
+) -> None:
     path = tmp_path / "run.yaml"
     path.write_text(text)
     with pytest.raises(OptionTypeError, match=f"{path}: {message}"):
@@ -78,8 +82,14 @@ def test_counts_and_rates_are_checked_before_training(flags: list[str], message:
 
 
 def _train_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "endodac_recipe.train", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=300, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "endodac_recipe.train", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
 
 
 def test_bad_config_files_and_counts_end_with_one_line_and_no_run(tmp_path: Path) -> None:

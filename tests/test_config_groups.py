@@ -45,10 +45,13 @@ def test_grouped_view_holds_every_value_under_its_group() -> None:
 def test_yaml_by_group_or_dotted_reads_as_the_flat_yaml(tmp_path: Path) -> None:
     flat, grouped, dotted = tmp_path / "flat.yaml", tmp_path / "grouped.yaml", tmp_path / "dotted.yaml"
     flat.write_text("data: video\ndata_path: clip.mp4\nbackbone: vits\nlr: 2.0e-4\noutput_dir: r\n")
-    grouped.write_text("data:\n  data: video\n  data_path: clip.mp4\nmodel:\n  backbone: vits\n"
-                       "optimisation:\n  lr: 2.0e-4\nrun:\n  output_dir: r\n")
-    dotted.write_text("data: video\ndata.data_path: clip.mp4\nmodel.backbone: vits\noptimisation.lr: 2.0e-4\n"
-                      "run.output_dir: r\n")
+    grouped.write_text(
+        "data:\n  data: video\n  data_path: clip.mp4\nmodel:\n  backbone: vits\n"
+        "optimisation:\n  lr: 2.0e-4\nrun:\n  output_dir: r\n"
+    )
+    dotted.write_text(
+        "data: video\ndata.data_path: clip.mp4\nmodel.backbone: vits\noptimisation.lr: 2.0e-4\nrun.output_dir: r\n"
+    )
     expected = TrainConfig.from_yaml(flat).to_dict()
     assert TrainConfig.from_yaml(grouped).to_dict() == expected == TrainConfig.from_yaml(dotted).to_dict()
     # flags still override a grouped file

@@ -76,7 +76,9 @@ def write_raw_keyframe(raw: Path, dataset: int, keyframe: int, n: int) -> Path:
     return data
 
 
-def test_prepare_scared_converts_raw_release_and_loaders_read_it(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_prepare_scared_converts_raw_release_and_loaders_read_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     raw, out = tmp_path / "raw", tmp_path / "out"
     write_raw_keyframe(raw, 8, 0, 5)  # datasets 8-9 number keyframes from 0: becomes keyframe1
     write_raw_keyframe(raw, 5, 4, 6)  # AF's test folder and pose sequence 1

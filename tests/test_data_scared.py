@@ -56,7 +56,10 @@ def write_scared_keyframe(root: Path, folder: str, n: int, *, stacked: bool = Fa
         if stacked:
             points[H:] = (1.0, 2.0, 999.0)  # the right view, below the left one
         tifffile.imwrite(data / "groundtruth" / f"scene_points{k:06d}.tiff", points, photometric="rgb")
-        frame = {"camera-calibration": {"KL": [[100, 0, 16], [0, 100, 12], [0, 0, 1]]}, "camera-pose": _pose(k).tolist()}
+        frame = {
+            "camera-calibration": {"KL": [[100, 0, 16], [0, 100, 12], [0, 0, 1]]},
+            "camera-pose": _pose(k).tolist(),
+        }
         (data / "frame_data" / f"frame_data{k:06d}.json").write_text(json.dumps(frame))
     return data
 
@@ -72,8 +75,12 @@ def write_split(root: Path, name: str, lines: list[str]) -> Path:
 def scared_root(tmp_path: Path) -> Path:
     write_scared_keyframe(tmp_path, "dataset1/keyframe1", 8)
     write_scared_keyframe(tmp_path, "dataset2/keyframe4", 6, stacked=True)
-    write_split(tmp_path, "train_files.txt", ["dataset1/keyframe1\t5\tl", "dataset1/keyframe1 2 l", "dataset1/keyframe1\t7\tl"])
-    write_split(tmp_path, "test_files.txt", ["dataset2/keyframe4\t4\tl", "dataset1/keyframe1\t3\tl", "dataset2/keyframe4\t2\tl"])
+    write_split(
+        tmp_path, "train_files.txt", ["dataset1/keyframe1\t5\tl", "dataset1/keyframe1 2 l", "dataset1/keyframe1\t7\tl"]
+    )
+    write_split(
+        tmp_path, "test_files.txt", ["dataset2/keyframe4\t4\tl", "dataset1/keyframe1\t3\tl", "dataset2/keyframe4\t2\tl"]
+    )
     write_split(tmp_path, "test_files_sequence1.txt", [f"dataset2/keyframe4\t{i}\tl" for i in range(1, 6)])
     return tmp_path
 
@@ -138,7 +145,10 @@ def test_evaluation_batches(scared_root: Path) -> None:
     depth_ds = build_depth_eval_dataset("scared", scared_root, height=12, width=16)
     batch = next(iter(DataLoader(depth_ds, batch_size=2, collate_fn=collate_depth_eval)))
     assert batch.image.shape == (2, 3, 12, 16) and len(batch) == 2
-    assert [d.shape for d in batch.depth_gt] == [(H, W), (H, W)] and batch.names == ["dataset2/keyframe4 4", "dataset1/keyframe1 3"]
+    assert [d.shape for d in batch.depth_gt] == [(H, W), (H, W)] and batch.names == [
+        "dataset2/keyframe4 4",
+        "dataset1/keyframe1 3",
+    ]
     pose_ds = build_pose_eval_dataset("scared", scared_root, height=12, width=16)
     pairs = next(iter(DataLoader(pose_ds, batch_size=3, collate_fn=collate_pose_pairs)))
     assert pairs.target.shape == pairs.source.shape == (3, 3, 12, 16) and pairs.pose_gt.shape == (3, 4, 4)
@@ -155,7 +165,9 @@ def test_missing_neighbour_frame_names_file_and_line(scared_root: Path) -> None:
 
 
 def test_split_line_naming_a_missing_frame_and_skip_bad(scared_root: Path) -> None:
-    split = write_split(scared_root, "train_files.txt", ["dataset1/keyframe1 5 l", "dataset1/keyframe1 40 l", "dataset9/keyframe1 3 l"])
+    split = write_split(
+        scared_root, "train_files.txt", ["dataset1/keyframe1 5 l", "dataset1/keyframe1 40 l", "dataset9/keyframe1 3 l"]
+    )
     with pytest.raises(DataError) as err:
         build_train_dataset("scared", scared_root, height=12, width=16)
     message = str(err.value)

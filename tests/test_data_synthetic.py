@@ -88,7 +88,9 @@ def test_tube_depth_matches_cylinder_and_end_wall_intersection() -> None:
     np.testing.assert_allclose(frame.depth, expected, atol=2e-3)
 
 
-def _warp_error(target: torch.Tensor, source: torch.Tensor, depth: np.ndarray, pose: np.ndarray, k: np.ndarray) -> float:
+def _warp_error(
+    target: torch.Tensor, source: torch.Tensor, depth: np.ndarray, pose: np.ndarray, k: np.ndarray
+) -> float:
     """Mean |I_t - I_{t+1}(proj(K T D K^-1 p))| over pixels that project inside (independent warp)."""
     height, width = depth.shape
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
@@ -135,7 +137,12 @@ def _warp_errors(root: Path, config: SyntheticConfig) -> dict[str, list[float]]:
         pose = pair.pose_gt.numpy().astype(np.float64)
         shifted = pose.copy()
         shifted[:3, 3] += [1.0, 0.0, 0.0]  # a 1 mm error, the size of one frame's motion
-        for name, candidate in (("true", pose), ("identity", np.eye(4)), ("inverse", np.linalg.inv(pose)), ("shift_1mm", shifted)):
+        for name, candidate in (
+            ("true", pose),
+            ("identity", np.eye(4)),
+            ("inverse", np.linalg.inv(pose)),
+            ("shift_1mm", shifted),
+        ):
             out[name].append(_warp_error(pair.target, pair.source, depth, candidate, config.K))
     return out
 
@@ -160,7 +167,14 @@ def test_inverse_square_falloff_and_specular_highlight() -> None:
     plain = TextureConfig(blotch_strength=0.0, fat_fraction=0.0, vessel_strength=0.0, grain_strength=0.0)
     light = LightConfig(ambient=0.0, specular=0.0, gamma=1.0, power=0.3, reference_distance_mm=50.0)
     config = SyntheticConfig(
-        width=33, height=33, scenes=("heightfield",), surface=FLAT, texture=plain, light=light, noise_std=0.0, vignetting=0.0
+        width=33,
+        height=33,
+        scenes=("heightfield",),
+        surface=FLAT,
+        texture=plain,
+        light=light,
+        noise_std=0.0,
+        vignetting=0.0,
     )
     scene = SyntheticScene(config, 0, 2)
     distances = (40.0, 60.0)
@@ -229,7 +243,9 @@ def test_generation_is_reproducible_from_seed(tmp_path: Path) -> None:
     assert a.keys() == b.keys() == c.keys()
     for key in a:
         assert np.array_equal(a[key], b[key]), key
-    assert not np.array_equal(a["dataset1/keyframe1/image_02/data/0000000001.png"], c["dataset1/keyframe1/image_02/data/0000000001.png"])
+    assert not np.array_equal(
+        a["dataset1/keyframe1/image_02/data/0000000001.png"], c["dataset1/keyframe1/image_02/data/0000000001.png"]
+    )
 
 
 @pytest.mark.slow  # spawns worker processes (each imports torch): ~15 s on 2 cores
@@ -254,9 +270,12 @@ def test_layout_file_formats_and_exports(small_dataset: tuple[Path, SyntheticCon
     pngs = sorted(p.name for p in data.glob("*.png"))
     assert pngs == [f"{i:010d}.png" for i in range(1, lengths[2] + 1)]  # 1-based, 10 digits
     assert sorted(p.name for p in (data / "groundtruth").iterdir()) == [
-        f"scene_points{i:06d}.tiff" for i in range(lengths[2])  # 0-based, 6 digits
+        f"scene_points{i:06d}.tiff"
+        for i in range(lengths[2])  # 0-based, 6 digits
     ]
-    assert sorted(p.name for p in (data / "frame_data").iterdir()) == [f"frame_data{i:06d}.json" for i in range(lengths[2])]
+    assert sorted(p.name for p in (data / "frame_data").iterdir()) == [
+        f"frame_data{i:06d}.json" for i in range(lengths[2])
+    ]
     assert not (root / "dataset1/keyframe1/image_02/data/groundtruth").exists()  # scene_points="eval"
     # scene_points: X, Y, Z (mm) in that order for the pixel's ray; frame_data: pose and KL.
     points = tifffile.imread(data / "groundtruth" / "scene_points000004.tiff")
@@ -280,7 +299,9 @@ def test_layout_file_formats_and_exports(small_dataset: tuple[Path, SyntheticCon
     gt = np.load(splits / "gt_depths.npz")["data"]
     assert gt.shape == (len(test_lines), 256, 320) and gt.dtype == np.float32
     for row, (folder, index, _) in enumerate(test_lines):
-        z = tifffile.imread(root / folder / "image_02/data/groundtruth" / f"scene_points{int(index) - 1:06d}.tiff")[..., 2]
+        z = tifffile.imread(root / folder / "image_02/data/groundtruth" / f"scene_points{int(index) - 1:06d}.tiff")[
+            ..., 2
+        ]
         np.testing.assert_array_equal(gt[row], z)
     seq = [ln.split() for ln in (splits / "test_files_sequence1.txt").read_text().splitlines()]
     poses = np.load(splits / "gt_poses_sequence1.npz")["data"]
@@ -325,7 +346,21 @@ def test_config_validation_errors() -> None:
 
 def test_prepare_synthetic_command_prints_speed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "cli"
-    argv = ["synthetic", "--output", str(out), "--frames", "9", "--sequences", "3", "--test-sequences", "1", "--width", "32", "--height", "24"]
+    argv = [
+        "synthetic",
+        "--output",
+        str(out),
+        "--frames",
+        "9",
+        "--sequences",
+        "3",
+        "--test-sequences",
+        "1",
+        "--width",
+        "32",
+        "--height",
+        "24",
+    ]
     assert prepare_main(argv + ["--seed", "4"]) == 0
     printed = capsys.readouterr().out
     assert "frames/s" in printed and "9 frames" in printed

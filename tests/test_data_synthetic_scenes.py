@@ -71,7 +71,9 @@ def _first_hit_reference(scene: SyntheticScene, c2s: np.ndarray) -> np.ndarray:
     def outside(p: np.ndarray) -> np.ndarray:  # p (..., 3): wall crossed (rho >= r) or end wall (z >= D)
         rho, theta, z = np.hypot(p[..., 0], p[..., 1]), np.arctan2(p[..., 1], p[..., 0]), p[..., 2]
         phase = z[..., None] * freq[:, 0] + theta[..., None] * freq[:, 1] + psi
-        fold = (0.75 + 0.25 * np.cos(theta - tube._fold_theta0)) * (0.5 * (1 + np.cos(tube._fold_k * z + tube._fold_phi))) ** 4
+        fold = (0.75 + 0.25 * np.cos(theta - tube._fold_theta0)) * (
+            0.5 * (1 + np.cos(tube._fold_k * z + tube._fold_phi))
+        ) ** 4
         r = tube.radius * (1 + np.cos(phase) @ b - tube.fold_depth * fold)
         return (rho >= r) | (z >= scene.surface_distance_mm)
 
@@ -145,7 +147,9 @@ def test_domains_differ_as_a_new_endoscope() -> None:
     assert set(source.scenes) == set(SCENE_STYLES) and "heightfield" not in target.scenes
     assert synthetic_domain("default") == SyntheticConfig()
     # One camera in the source, and each sequence its own texture and light.
-    scenes = [SyntheticScene(source, scene_seed(source, n), 8, style) for n, style in enumerate(source.sequence_scenes()[:3])]
+    scenes = [
+        SyntheticScene(source, scene_seed(source, n), 8, style) for n, style in enumerate(source.sequence_scenes()[:3])
+    ]
     assert len({s.texture.base_color for s in scenes}) == 3 and len({s.light.power for s in scenes}) == 3
     assert scene_seed(source, 0) != scene_seed(target, 0)  # the target's scenes are its own
     with pytest.raises(ValueError, match="unknown synthetic domain"):
@@ -171,8 +175,16 @@ def test_vignetting_around_the_principal_point_and_cone_fall_off() -> None:
     light = LightConfig(ambient=0.0, specular=0.0, gamma=1.0, power=0.3, reference_distance_mm=50.0)
     flat = SurfaceConfig(amplitude_mm=0.0, distance_jitter=0.0)
     base = SyntheticConfig(
-        width=41, height=33, cx=0.6, cy=0.4, scenes=("heightfield",), surface=flat, texture=plain, light=light,
-        noise_std=0.0, vignetting=0.0,
+        width=41,
+        height=33,
+        cx=0.6,
+        cy=0.4,
+        scenes=("heightfield",),
+        surface=flat,
+        texture=plain,
+        light=light,
+        noise_std=0.0,
+        vignetting=0.0,
     )
     pose = np.eye(4)
 
@@ -213,7 +225,9 @@ def test_cache_folder_is_keyed_by_every_generator_option(tmp_path: Path, monkeyp
     stamp = (first / "synthetic_config.json").stat().st_mtime_ns
     second = ensure_synthetic_dataset(None, variants[1])  # another frame count: another folder, no error
     assert first == roots[0] and second == roots[1]
-    assert ensure_synthetic_dataset(None, base) == first and (first / "synthetic_config.json").stat().st_mtime_ns == stamp
+    assert (
+        ensure_synthetic_dataset(None, base) == first and (first / "synthetic_config.json").stat().st_mtime_ns == stamp
+    )
 
 
 def test_training_resolves_the_synthetic_cache_by_frame_count(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -85,7 +85,9 @@ def test_crop_cuts_the_frame_and_renormalises_K(tmp_path: Path) -> None:
 
 def test_video_file_is_decoded_in_order(tmp_path: Path) -> None:
     _write_video(tmp_path / "clip.mp4", 6)
-    ds = build_train_dataset("video", tmp_path / "clip.mp4", height=16, width=24, augment=False, cache_dir=tmp_path / "cache")
+    ds = build_train_dataset(
+        "video", tmp_path / "clip.mp4", height=16, width=24, augment=False, cache_dir=tmp_path / "cache"
+    )
     assert len(ds) == 4 and ds[0].name == "clip 2" and ds[0].intrinsics_known is False
     for i in range(4):
         np.testing.assert_allclose(_grey(ds[i].color), [20 + 15 * (i + 1), 20 + 15 * i, 20 + 15 * (i + 2)], atol=4.0)

@@ -46,7 +46,12 @@ def test_multiscale_shapes_range_and_no_resize_at_the_reference_size() -> None:
     for d in out.disparities:
         assert d.min() > 0 and d.max() < 1
     # 256 x 320 is exactly what the decoders produce from a 16 x 20 grid, so nothing is resampled.
-    decoders = [net.depth_head.conv_depth_1, net.depth_head.conv_depth_2, net.depth_head.conv_depth_3, net.depth_head.conv_depth_4]
+    decoders = [
+        net.depth_head.conv_depth_1,
+        net.depth_head.conv_depth_2,
+        net.depth_head.conv_depth_3,
+        net.depth_head.conv_depth_4,
+    ]
     with torch.no_grad():
         for d, dec, p in zip(out.disparities, decoders, paths.finest_first()):
             assert torch.equal(d, torch.sigmoid(dec(p)))

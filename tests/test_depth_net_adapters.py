@@ -84,7 +84,9 @@ def test_only_adapters_and_decoders_train() -> None:
     loss = sum(d.mean() for d in model(images, mode="multiscale").disparities)
     loss.backward()
     assert all(p.grad is None for n, p in model.named_parameters() if not p.requires_grad)
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in model.named_parameters() if "conv_depth_1" in n)
+    assert any(
+        p.grad is not None and p.grad.abs().sum() > 0 for n, p in model.named_parameters() if "conv_depth_1" in n
+    )
 
 
 def test_conv_neck_at_the_head_taps_and_config_left_untouched() -> None:

@@ -60,8 +60,15 @@ def run_page(page: Path, cwd: Path, timeout: int) -> str:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), str(ROOT / "tests")]), OMP_NUM_THREADS="1")
     # ``python`` in the bash blocks is this interpreter.
     env["PATH"] = os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")])
-    result = subprocess.run([sys.executable, "-c", page_script(page)], cwd=cwd, env=env, capture_output=True, check=False,
-                            text=True, timeout=timeout)
+    result = subprocess.run(
+        [sys.executable, "-c", page_script(page)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        check=False,
+        text=True,
+        timeout=timeout,
+    )
     assert result.returncode == 0, f"{page.name}:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}"
     return result.stdout
 
@@ -176,8 +183,15 @@ def _build_api_page(tmp_path: Path) -> str:
     config["validation"] = {"links": {"not_found": "ignore"}}
     (tmp_path / "mkdocs.yml").write_text(yaml.safe_dump(config))
     env = dict(os.environ, NO_MKDOCS_2_WARNING="1")
-    result = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(tmp_path / "mkdocs.yml")],
-                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=600, check=False)
+    result = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", str(tmp_path / "mkdocs.yml")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     return (tmp_path / "site" / "api" / "dvlora" / "index.html").read_text()
 
@@ -185,8 +199,10 @@ def _build_api_page(tmp_path: Path) -> str:
 def _sections(html: str) -> dict[str, str]:
     """HTML of each top-level object of the page (``id="dvlora.NAME"`` up to the next one)."""
     starts = [(m.group(1), m.start()) for m in re.finditer(r'id="dvlora\.([A-Za-z_]+)"', html)]
-    return {name: html[start : (starts[i + 1][1] if i + 1 < len(starts) else len(html))]
-            for i, (name, start) in enumerate(starts)}
+    return {
+        name: html[start : (starts[i + 1][1] if i + 1 < len(starts) else len(html))]
+        for i, (name, start) in enumerate(starts)
+    }
 
 
 def _text(html: str) -> str:
@@ -203,7 +219,7 @@ def test_every_public_dvlora_name_has_a_rendered_docstring_with_its_arguments(tm
     for name in dvlora.__all__:
         assert name in sections, f"dvlora.{name} is not on the API page"
         section = sections[name]
-        contents = section[section.find('class="doc doc-contents'):]
+        contents = section[section.find('class="doc doc-contents') :]
         paragraphs = [_text(p) for p in re.findall(r"<p>(.*?)</p>", contents, flags=re.DOTALL)]
         assert any(len(p.split()) >= 5 for p in paragraphs), f"dvlora.{name} has no rendered docstring"
         obj = getattr(dvlora, name)

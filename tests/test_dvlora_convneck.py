@@ -44,7 +44,14 @@ def test_step0_equals_base_with_conv_neck_at_two_resolutions(family: str) -> Non
 
 @pytest.mark.parametrize(
     "family, prefix",
-    [("timm", 1), ("timm_reg4", 5), ("dinov2_layout", 1), ("dinov2_layout_reg4", 5), ("hf_dinov2", 1), ("hf_dinov2_reg", 5)],
+    [
+        ("timm", 1),
+        ("timm_reg4", 5),
+        ("dinov2_layout", 1),
+        ("dinov2_layout_reg4", 5),
+        ("hf_dinov2", 1),
+        ("hf_dinov2_reg", 5),
+    ],
 )
 def test_prefix_tokens_are_counted_from_the_backbone(family: str, prefix: int) -> None:
     backbone = dvlora.find_vit_backbone(BUILDERS[family]())
@@ -266,7 +273,9 @@ def test_models_without_token_grid_get_a_clear_error(name: str) -> None:
 
 def test_image_size_not_a_multiple_of_the_patch_says_what_to_do() -> None:
     model = get_peft_model(tiny_timm_vit(), DVLoraConfig())
-    with pytest.raises(ValueError, match=r"60×70 pixels, not a multiple of the patch size 14×14.*56×70 or 70×70.*dynamic_img_pad=True"):
+    with pytest.raises(
+        ValueError, match=r"60×70 pixels, not a multiple of the patch size 14×14.*56×70 or 70×70.*dynamic_img_pad=True"
+    ):
         model(torch.randn(1, 3, 60, 70))
     model(torch.randn(1, 3, 56, 70))  # multiples pass
     plain = model.unload()
@@ -278,7 +287,13 @@ def test_padding_vit_takes_any_size_with_conv_neck() -> None:
 
     torch.manual_seed(0)
     base = VisionTransformer(
-        img_size=56, patch_size=14, embed_dim=32, depth=2, num_heads=2, num_classes=0, dynamic_img_size=True,
+        img_size=56,
+        patch_size=14,
+        embed_dim=32,
+        depth=2,
+        num_heads=2,
+        num_classes=0,
+        dynamic_img_size=True,
         dynamic_img_pad=True,
     ).eval()
     x = torch.randn(1, 3, 60, 70)

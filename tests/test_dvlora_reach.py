@@ -24,19 +24,33 @@ EVA_NAMES = sorted({name for pattern in EVA_PATTERNS for name in timm.list_model
 # enormous, RoPE with absolute positions / mixed RoPE / register-only / four registers); every name runs under
 # the `slow` marker.
 EVA_DEFAULT = (
-    "vit_small_patch16_dinov3", "vit_small_plus_patch16_dinov3_qkvb", "vit_7b_patch16_dinov3", "eva02_tiny_patch14_224",
-    "eva02_base_patch16_clip_224", "eva02_enormous_patch14_clip_224", "vit_small_patch16_rope_ape_224",
-    "vit_small_patch16_rope_mixed_224", "vit_medium_patch16_rope_reg1_gap_256", "vit_betwixt_patch16_rope_reg4_gap_256",
+    "vit_small_patch16_dinov3",
+    "vit_small_plus_patch16_dinov3_qkvb",
+    "vit_7b_patch16_dinov3",
+    "eva02_tiny_patch14_224",
+    "eva02_base_patch16_clip_224",
+    "eva02_enormous_patch14_clip_224",
+    "vit_small_patch16_rope_ape_224",
+    "vit_small_patch16_rope_mixed_224",
+    "vit_medium_patch16_rope_reg1_gap_256",
+    "vit_betwixt_patch16_rope_reg4_gap_256",
 )
 # Small members of each kind at their real width (SwiGLU, GluMlp, registers, RoPE variants); the rest are
 # built at width 64 (the layout, MLP kind, rotary embedding and prefix tokens stay those of the model).
-REAL_WIDTH = ("vit_small_patch16_dinov3", "vit_small_plus_patch16_dinov3", "eva02_tiny_patch14_224", "vit_small_patch16_rope_mixed_224")
+REAL_WIDTH = (
+    "vit_small_patch16_dinov3",
+    "vit_small_plus_patch16_dinov3",
+    "eva02_tiny_patch14_224",
+    "vit_small_patch16_rope_mixed_224",
+)
 
 
 def build_eva(name: str, narrow: bool = True, depth: int = 4) -> nn.Module:
     torch.manual_seed(0)
     kwargs = {"embed_dim": 64, "num_heads": 2} if narrow else {}
-    model = timm.create_model(name, pretrained=False, img_size=64, depth=depth, num_classes=0, dynamic_img_size=True, **kwargs)
+    model = timm.create_model(
+        name, pretrained=False, img_size=64, depth=depth, num_classes=0, dynamic_img_size=True, **kwargs
+    )
     return randomize_(model.eval(), scale=0.2)
 
 
@@ -81,7 +95,9 @@ def check_family(base: nn.Module, x: torch.Tensor, forward, tmp_path, rebuild) -
     forward(model, x).square().mean().backward()
     grads = {n for n, p in model.named_parameters() if p.grad is not None}
     adapter = {n for n, p in model.named_parameters() if ".dvlora_" in n}
-    assert grads == adapter, f"gradients outside the adapter: {sorted(grads - adapter)[:3]}, missing: {sorted(adapter - grads)[:3]}"
+    assert grads == adapter, (
+        f"gradients outside the adapter: {sorted(grads - adapter)[:3]}, missing: {sorted(adapter - grads)[:3]}"
+    )
     assert all(model.get_parameter(n).grad.abs().sum() > 0 for n in adapter)
     model.eval()
     with torch.no_grad():
@@ -111,10 +127,20 @@ def test_timm_eva_family_narrow(name: str, tmp_path) -> None:
 
 
 def test_eva_family_list_is_the_one_the_issue_names() -> None:
-    assert len(EVA_NAMES) >= 30 and {"vit_small_patch16_dinov3", "eva02_tiny_patch14_224", "vit_small_patch16_rope_224"} <= set(EVA_NAMES)
+    assert len(EVA_NAMES) >= 30 and {
+        "vit_small_patch16_dinov3",
+        "eva02_tiny_patch14_224",
+        "vit_small_patch16_rope_224",
+    } <= set(EVA_NAMES)
     assert set(EVA_DEFAULT) <= set(EVA_NAMES)
-    prefixes = {name: build_eva(name, depth=1).num_prefix_tokens for name in ("vit_small_patch16_dinov3", "vit_betwixt_patch16_rope_reg4_gap_256")}
-    assert prefixes == {"vit_small_patch16_dinov3": 5, "vit_betwixt_patch16_rope_reg4_gap_256": 4}  # class + 4 registers; 4 registers
+    prefixes = {
+        name: build_eva(name, depth=1).num_prefix_tokens
+        for name in ("vit_small_patch16_dinov3", "vit_betwixt_patch16_rope_reg4_gap_256")
+    }
+    assert prefixes == {
+        "vit_small_patch16_dinov3": 5,
+        "vit_betwixt_patch16_rope_reg4_gap_256": 4,
+    }  # class + 4 registers; 4 registers
 
 
 @pytest.mark.parametrize("name", REAL_WIDTH)
@@ -135,8 +161,14 @@ def hf_dinov3(gated: bool = False) -> nn.Module:
 
     torch.manual_seed(0)
     config = DINOv3ViTConfig(
-        hidden_size=64, num_hidden_layers=4, num_attention_heads=2, intermediate_size=128, image_size=64, patch_size=16,
-        num_register_tokens=4, use_gated_mlp=gated,
+        hidden_size=64,
+        num_hidden_layers=4,
+        num_attention_heads=2,
+        intermediate_size=128,
+        image_size=64,
+        patch_size=16,
+        num_register_tokens=4,
+        use_gated_mlp=gated,
     )
     return randomize_(DINOv3ViTModel(config).eval(), scale=0.2)
 
@@ -185,7 +217,9 @@ def test_target_modules_on_a_model_without_vit_adapts_trains_saves_loads(tmp_pat
         losses.append(loss.item())
     assert losses[-1] < losses[0]
     after = dict(model.named_parameters())
-    assert not torch.equal(after["base_model.model.lin0.dvlora_u.default"], before["base_model.model.lin0.dvlora_u.default"])
+    assert not torch.equal(
+        after["base_model.model.lin0.dvlora_u.default"], before["base_model.model.lin0.dvlora_u.default"]
+    )
     model.save_pretrained(tmp_path)
     loaded = PeftModel.from_pretrained(fresh, tmp_path)
     with torch.no_grad():
@@ -237,7 +271,9 @@ def test_mixed_batch_equals_per_adapter_forwards(builder: str) -> None:
             per[adapter] = model(x)
         with model.disable_adapter():
             per["__base__"] = model(x)
-    assert rel_err(per["endo1"], per["endo2"]) > 1e-2 and rel_err(per["endo1"], base_out) > 1e-2  # the adapters differ clearly
+    assert (
+        rel_err(per["endo1"], per["endo2"]) > 1e-2 and rel_err(per["endo1"], base_out) > 1e-2
+    )  # the adapters differ clearly
     for i, name in enumerate(names):
         assert rel_err(mixed[i], per[name][i]) <= 1e-5, f"sample {i} ({name})"
     assert rel_err(mixed[2], base_out[2]) <= 1e-6  # "__base__" is the base model
@@ -276,8 +312,12 @@ def test_mixed_batch_errors() -> None:
 # ------------------------------------------------------------------------------ rank and alpha patterns
 def test_rank_and_alpha_pattern_as_peft_lora(tmp_path) -> None:
     config = DVLoraConfig(
-        r=4, lora_alpha=8, rank_pattern={r"blocks\.1\.mlp\.fc1": 2, "fc2": 6}, alpha_pattern={"blocks.0.mlp.fc1": 3},
-        init_weights=False, conv_neck_layers=[],
+        r=4,
+        lora_alpha=8,
+        rank_pattern={r"blocks\.1\.mlp\.fc1": 2, "fc2": 6},
+        alpha_pattern={"blocks.0.mlp.fc1": 3},
+        init_weights=False,
+        conv_neck_layers=[],
     )
     model = get_peft_model(tiny_timm_vit(dim=32, depth=2), config)
     layers = {n.removeprefix("base_model.model."): m for n, m in model.named_modules() if isinstance(m, dvlora.Linear)}
@@ -304,7 +344,10 @@ def test_rank_and_alpha_pattern_as_peft_lora(tmp_path) -> None:
 
 @pytest.mark.parametrize(
     "kwargs, message",
-    [({"rank_pattern": {"fc1": 0}}, r"rank_pattern\['fc1'\]"), ({"alpha_pattern": {"fc1": math.nan}}, r"alpha_pattern\['fc1'\]")],
+    [
+        ({"rank_pattern": {"fc1": 0}}, r"rank_pattern\['fc1'\]"),
+        ({"alpha_pattern": {"fc1": math.nan}}, r"alpha_pattern\['fc1'\]"),
+    ],
 )
 def test_pattern_validation(kwargs, message) -> None:
     with pytest.raises(ValueError, match=message):
@@ -339,7 +382,9 @@ def test_torch_compile_dvlora_linears() -> None:
     # aot_eager: dynamo's graph capture and AOT autograd (where the fused autograd.Function could break), without
     # inductor's C++ code generation, which takes minutes on a 2-core CPU; the ViT and inductor runs are `slow`.
     torch.manual_seed(0)
-    model = get_peft_model(MLP(), DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, conv_neck_layers=[]))
+    model = get_peft_model(
+        MLP(), DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, conv_neck_layers=[])
+    )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         compile_check(model, torch.randn(8, 10), "aot_eager")

@@ -66,7 +66,9 @@ def test_formula_and_gradients_match_independent_computation(fused: bool, monkey
     # Independent: float64, explicit diagonal matrices, paper eq. 2 with alpha / r.
     W = layer.base_layer.weight.detach().double()
     b = layer.base_layer.bias.detach().double()
-    A, B, u, v = (getattr(layer, n)["default"].detach().double().requires_grad_() for n in dvlora.layer.LINEAR_ADAPTER_NAMES)
+    A, B, u, v = (
+        getattr(layer, n)["default"].detach().double().requires_grad_() for n in dvlora.layer.LINEAR_ADAPTER_NAMES
+    )
     xd = x.detach().double().requires_grad_()
     ref = xd @ W.T + b + (5 / 3) * (xd @ (torch.diag(v) @ B @ torch.diag(u) @ A).T)
     ref.square().sum().backward()
@@ -83,7 +85,9 @@ def test_formula_and_gradients_match_independent_computation(fused: bool, monkey
 
 def test_initialisation_as_reference() -> None:
     torch.manual_seed(0)
-    layer = get_peft_model(nn.Sequential(nn.Linear(300, 500)), DVLoraConfig(target_modules=["0"], **NO_NECK)).base_model.model[0]
+    layer = get_peft_model(
+        nn.Sequential(nn.Linear(300, 500)), DVLoraConfig(target_modules=["0"], **NO_NECK)
+    ).base_model.model[0]
     A, B, u, v = (getattr(layer, n)["default"] for n in dvlora.layer.LINEAR_ADAPTER_NAMES)
     assert torch.count_nonzero(B) == 0
     bound = 1 / math.sqrt(300)  # kaiming_uniform(a=sqrt(5)) on (r, in)
@@ -187,7 +191,9 @@ def test_inject_adapter_in_model_and_state_dict_roundtrip() -> None:
     state = get_peft_model_state_dict(src)
     assert set(state) == {f"lin{i}.dvlora_{t}" for i in (0, 1) for t in "ABuv"}
     torch.manual_seed(2)
-    dst = inject_adapter_in_model(DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, **NO_NECK), copy_of_base)
+    dst = inject_adapter_in_model(
+        DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, **NO_NECK), copy_of_base
+    )
     x = torch.randn(3, 10)
     assert not torch.allclose(dst(x), src(x))
     result = set_peft_model_state_dict(dst, state)
@@ -235,11 +241,12 @@ def test_refused_safe_merge_of_a_broken_conv_neck() -> None:
     assert _tuner_state(model)[0] == count
 
 
-
 def test_merge_unmerge_and_safe_merge() -> None:
     model = get_peft_model(TwoLinear(), DVLoraConfig(target_modules=["lin0", "lin1"], init_weights=False, **NO_NECK))
     x = torch.randn(5, 10)
-    base_weights = {n: m.weight.detach().clone() for n, m in model.base_model.model.named_modules() if isinstance(m, nn.Linear)}
+    base_weights = {
+        n: m.weight.detach().clone() for n, m in model.base_model.model.named_modules() if isinstance(m, nn.Linear)
+    }
     expected = model(x)
     model.merge_adapter()
     assert (model(x) - expected).abs().max() <= 1e-5
@@ -302,8 +309,12 @@ def test_layers_to_transform_restricts_blocks() -> None:
     model = get_peft_model(tiny_timm_vit(depth=4), DVLoraConfig(layers_to_transform=[1, 3], **NO_NECK))
     adapted = sorted(n for n, m in model.named_modules() if isinstance(m, dvlora.Linear))
     assert [n.split("blocks.")[1].split(".")[0] for n in adapted] == ["1", "1", "3", "3"]
-    model = get_peft_model(tiny_timm_vit(depth=4), DVLoraConfig(target_modules=["fc1"], layers_to_transform=[2], **NO_NECK))
-    assert [n for n, m in model.named_modules() if isinstance(m, dvlora.Linear)] == ["base_model.model.blocks.2.mlp.fc1"]
+    model = get_peft_model(
+        tiny_timm_vit(depth=4), DVLoraConfig(target_modules=["fc1"], layers_to_transform=[2], **NO_NECK)
+    )
+    assert [n for n, m in model.named_modules() if isinstance(m, dvlora.Linear)] == [
+        "base_model.model.blocks.2.mlp.fc1"
+    ]
 
 
 # ------------------------------------------------------------------------------------------- phases
@@ -405,8 +416,12 @@ def test_default_targets_without_vit_say_what_to_do() -> None:
 
 def test_layers_to_transform_outside_the_vit_names_index_and_range() -> None:
     for kwargs in ({}, {"target_modules": ["fc1"]}):
-        with pytest.raises(ValueError, match=r"layers_to_transform has block index 99.*12 transformer blocks \(valid indices 0\.\.11\)"):
-            get_peft_model(tiny_timm_vit(dim=32, depth=12), DVLoraConfig(layers_to_transform=[3, 99], **kwargs, **NO_NECK))
+        with pytest.raises(
+            ValueError, match=r"layers_to_transform has block index 99.*12 transformer blocks \(valid indices 0\.\.11\)"
+        ):
+            get_peft_model(
+                tiny_timm_vit(dim=32, depth=12), DVLoraConfig(layers_to_transform=[3, 99], **kwargs, **NO_NECK)
+            )
 
 
 def test_truncated_adapter_file_is_named(tmp_path) -> None:
@@ -429,10 +444,19 @@ def test_product_cites_the_paper_or_reference_code_not_spec_notes() -> None:
     import re
 
     root = pathlib.Path(__file__).resolve().parents[1]
-    files = [*sorted((root / "dvlora").glob("*.py")), root / "docs" / "dvlora.md", root / "benchmarks" / "adapter_overhead.py"]
+    files = [
+        *sorted((root / "dvlora").glob("*.py")),
+        root / "docs" / "dvlora.md",
+        root / "benchmarks" / "adapter_overhead.py",
+    ]
     files += sorted((root / "tests").glob("test_dvlora_*.py")) + [root / "tests" / "vit_builders.py"]
     pattern = re.compile("spec" + r"\s*§|_" + r"spec\.md|shared/" + "specs")  # split so this file does not match itself
-    hits = [f"{f.relative_to(root)}:{i}" for f in files for i, line in enumerate(f.read_text().splitlines(), 1) if pattern.search(line)]
+    hits = [
+        f"{f.relative_to(root)}:{i}"
+        for f in files
+        for i, line in enumerate(f.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
     assert not hits, f"citations of spec notes the repository does not hold: {hits}"
 
 

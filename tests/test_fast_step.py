@@ -30,8 +30,16 @@ def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0
     jitter = (color * (0.8 + 0.4 * torch.rand(b, 1, 3, 1, 1, generator=g))).clamp(0, 1)
     K = torch.tensor([[0.82 * w, 0, 0.5 * w, 0], [0, 1.02 * h, 0.5 * h, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
     K = K.expand(b, 4, 4, 4).clone()
-    return TrainBatch(frame_ids=frame_ids, color=color, color_aug=jitter, K=K, inv_K=torch.linalg.inv(K),
-                      intrinsics_known=True, index=torch.arange(b), names=[""] * b)
+    return TrainBatch(
+        frame_ids=frame_ids,
+        color=color,
+        color_aug=jitter,
+        K=K,
+        inv_K=torch.linalg.inv(K),
+        intrinsics_known=True,
+        index=torch.arange(b),
+        names=[""] * b,
+    )
 
 
 def _step(system, config, batch):
@@ -64,8 +72,15 @@ def _close(a: torch.Tensor, b: torch.Tensor, name: str) -> None:
 
 @pytest.mark.parametrize("lighting, intrinsics", [(True, "learn"), (False, "given")])
 def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics: str) -> None:
-    config = quickstart_config(output_dir=str(tmp_path / "run"), height=64, width=96, batch_size=2,
-                               lighting=lighting, intrinsics=intrinsics, warmup_steps=0)
+    config = quickstart_config(
+        output_dir=str(tmp_path / "run"),
+        height=64,
+        width=96,
+        batch_size=2,
+        lighting=lighting,
+        intrinsics=intrinsics,
+        warmup_steps=0,
+    )
     plain = build_system(config, batch_sources=False, channels_last=False)
     fast = build_system(config)
     fast.load_state_dict(plain.state_dict())
@@ -82,7 +97,9 @@ def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics
             _close(grad, got[stage][name], name)
     for name, value in expected["buffers"].items():
         if value.is_floating_point():
-            torch.testing.assert_close(got["buffers"][name], value, rtol=1e-4, atol=1e-6, msg=lambda m, name=name: f"{name}: {m}")
+            torch.testing.assert_close(
+                got["buffers"][name], value, rtol=1e-4, atol=1e-6, msg=lambda m, name=name: f"{name}: {m}"
+            )
         else:
             assert torch.equal(got["buffers"][name], value), name
     _close(expected["K"], got["K"], "K")

@@ -114,7 +114,9 @@ def test_foundation_files_load_as_released_weights(tiny_foundation):
     assert torch.equal(net.state_dict()["pretrained.cls_token"], state["pretrained.cls_token"])
     torch.manual_seed(found.config.seed)  # the weights are the trained ones, not the initialisation
     fresh = build_depth_net("vits", "v1", vit_size=found.config.vit_size).state_dict()
-    assert not torch.allclose(fresh["depth_head.scratch.output_conv2.2.weight"], state["depth_head.scratch.output_conv2.2.weight"])
+    assert not torch.allclose(
+        fresh["depth_head.scratch.output_conv2.2.weight"], state["depth_head.scratch.output_conv2.2.weight"]
+    )
     PoseIntrinsicsNet(encoder_weights=found.pose_weights)  # the format --pose-weights reads, strictly
     manifest = json.loads((found.root / "foundation.json").read_text())
     for key in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"):

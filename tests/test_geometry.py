@@ -78,9 +78,7 @@ def test_backproject_then_project_is_the_identity_grid() -> None:
 
 def test_axis_angle_90_degrees_about_z() -> None:
     R = axis_angle_to_matrix(torch.tensor([[0.0, 0.0, math.pi / 2]]))
-    expected = torch.tensor(
-        [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
-    )
+    expected = torch.tensor([[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
     torch.testing.assert_close(R[0], expected, atol=1e-6, rtol=0)
 
 
@@ -138,9 +136,7 @@ def test_translation_of_a_fronto_parallel_plane_shifts_by_f_t_over_z() -> None:
     inside = (cols + du <= W - 1) & (rows + dv >= 0)
     torch.testing.assert_close(warped[:, 0][inside[:, 0]], (cols + du)[inside], atol=1e-4, rtol=0)
     torch.testing.assert_close(warped[:, 1][inside[:, 0]], (rows + dv)[inside], atol=1e-4, rtol=0)
-    torch.testing.assert_close(
-        warped[:, 2][inside[:, 0]], ((cols + du) * (rows + dv))[inside], atol=1e-3, rtol=0
-    )
+    torch.testing.assert_close(warped[:, 2][inside[:, 0]], ((cols + du) * (rows + dv))[inside], atol=1e-3, rtol=0)
     assert torch.equal(valid.bool(), inside)
     # an integer shift moves the pixels exactly
     T2 = translation_matrix(torch.tensor([[tx, 0.0, 0.0]]))

@@ -91,9 +91,7 @@ def test_lighting_terms_by_hand_for_a_constant_shift() -> None:
     assert not terms.occlusion_mask.requires_grad
     for s in range(4):
         torch.testing.assert_close(terms.appearance_flow[s], torch.full((1, 3, H, W), 0.2), atol=1e-6, rtol=0)
-        torch.testing.assert_close(
-            terms.refined[s], (target + 0.2 * expected_mask).clamp(max=1.0), atol=1e-6, rtol=0
-        )
+        torch.testing.assert_close(terms.refined[s], (target + 0.2 * expected_mask).clamp(max=1.0), atol=1e-6, rtol=0)
     assert terms.refined[0][..., 0, 2:].eq(1.0).all() and terms.refined[0][..., 0, :2].eq(0.9).all()
 
 

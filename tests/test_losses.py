@@ -156,8 +156,13 @@ def test_main_loss_terms_by_hand() -> None:
     torch.testing.assert_close(out.total, terms)
     torch.testing.assert_close(out.total, torch.stack(out.per_scale).mean())
     assert set(out.scalars()) == {
-        "loss/total", "loss/scale_0", "loss/scale_1", "loss/reprojection",
-        "loss/disparity_smoothness", "loss/transform_constraint", "loss/transform_smoothness",
+        "loss/total",
+        "loss/scale_0",
+        "loss/scale_1",
+        "loss/reprojection",
+        "loss/disparity_smoothness",
+        "loss/transform_constraint",
+        "loss/transform_smoothness",
     }
 
 
@@ -215,8 +220,11 @@ def test_loss_inputs_are_validated() -> None:
         )
     with pytest.raises(ValueError, match="occlusion_mask"):
         LightingTerms(
-            registration=[torch.zeros(1, 3, H, W)], appearance_flow=[torch.zeros(1, 3, H, W)],
-            refined=[torch.zeros(1, 3, H, W)], flow=[torch.zeros(1, 2, H, W)], occlusion_mask=torch.zeros(1, H, W),
+            registration=[torch.zeros(1, 3, H, W)],
+            appearance_flow=[torch.zeros(1, 3, H, W)],
+            refined=[torch.zeros(1, 3, H, W)],
+            flow=[torch.zeros(1, 2, H, W)],
+            occlusion_mask=torch.zeros(1, H, W),
         )
     with pytest.raises(ValueError, match="ssim_alpha"):
         LossWeights(ssim_alpha=1.5)

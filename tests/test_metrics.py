@@ -413,7 +413,10 @@ def _results() -> EvaluationResults:
     gt_rel = _relative(_camera_poses_on_circle(9))
     pred_rel = gt_rel.copy()
     pred_rel[:, :3, 3] += rng.normal(scale=0.05, size=(8, 3))
-    pose = (evaluate_pose_sequence(gt_rel, pred_rel, name="Seq.1"), evaluate_pose_sequence(gt_rel, gt_rel, name="Seq.2"))
+    pose = (
+        evaluate_pose_sequence(gt_rel, pred_rel, name="Seq.1"),
+        evaluate_pose_sequence(gt_rel, gt_rel, name="Seq.2"),
+    )
     intr = summarise_intrinsics(np.array([[0.80, 1.00, 0.50, 0.52], [0.84, 1.08, 0.52, 0.50]]))
     return EvaluationResults(depth=(ev.summary(),), pose=pose, intrinsics=intr, meta={"run": "runs/x"})
 

@@ -133,8 +133,18 @@ def test_infer_onnx_writes_the_pytorch_depth_pngs(run: tuple[Path, Path], tmp_pa
     outputs = {}
     for runtime in ("torch", "onnx"):
         out = tmp_path / runtime
-        argv = ["--model", str(export), "--input", str(frame), "--output", str(out), "--no-preview",
-                "--format", "png", "npy"]
+        argv = [
+            "--model",
+            str(export),
+            "--input",
+            str(frame),
+            "--output",
+            str(out),
+            "--no-preview",
+            "--format",
+            "png",
+            "npy",
+        ]
         assert infer_cli.main([*argv, "--runtime", runtime]) == 0
         outputs[runtime] = (_codes(out / f"{frame.stem}_depth.png"), np.load(out / f"{frame.stem}_depth.npy"))
     (torch_codes, torch_depth), (onnx_codes, onnx_depth) = outputs["torch"], outputs["onnx"]
@@ -155,8 +165,12 @@ def test_infer_onnx_writes_the_pytorch_depth_pngs(run: tuple[Path, Path], tmp_pa
     plain.mkdir()
     (plain / "endodac_export.json").write_text(json.dumps({**info, "onnx": {}}))
     capsys.readouterr()
-    assert infer_cli.main(["--model", str(plain), "--input", str(frame), "--output", str(tmp_path / "o"),
-                           "--runtime", "onnx"]) == 2
+    assert (
+        infer_cli.main(
+            ["--model", str(plain), "--input", str(frame), "--output", str(tmp_path / "o"), "--runtime", "onnx"]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "export it with --onnx" in err
     with pytest.raises(ExportError, match="--onnx"):
@@ -174,6 +188,10 @@ def test_missing_extra_names_it(run: tuple[Path, Path], tmp_path: Path, monkeypa
     assert err.startswith("error: ") and err.count("\n") == 0 and "dvlora[deploy]" in err
     assert not out.exists()  # refused before anything was written
     frame = min((data / "dataset1" / "keyframe1" / "image_02" / "data").glob("*.png"))
-    assert infer_cli.main(["--model", str(out), "--input", str(frame), "--output", str(tmp_path / "o"),
-                           "--runtime", "onnx"]) == 2
+    assert (
+        infer_cli.main(
+            ["--model", str(out), "--input", str(frame), "--output", str(tmp_path / "o"), "--runtime", "onnx"]
+        )
+        == 2
+    )
     assert "dvlora[deploy]" in capsys.readouterr().err

@@ -138,7 +138,9 @@ def test_read_ascii_ply(tmp_path) -> None:
     back = read_ply(tmp_path / "a.ply")
     np.testing.assert_array_equal(back.points, [[1, 2, 3], [-1.5, 0, 4]])
     np.testing.assert_array_equal(back.colors, [[255, 0, 10], [0, 128, 255]])
-    (tmp_path / "mesh.ply").write_text(text.replace("end_header", "element face 0\nproperty list uchar int v\nend_header"))
+    (tmp_path / "mesh.ply").write_text(
+        text.replace("end_header", "element face 0\nproperty list uchar int v\nend_header")
+    )
     with pytest.raises(ValueError, match="vertex-only"):
         read_ply(tmp_path / "mesh.ply")
 

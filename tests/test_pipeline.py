@@ -83,8 +83,12 @@ def test_evaluate_export_load_infer(runs: dict[str, Path], data: Path, tmp_path:
     floor = constant_floor_by_hand(data, height=64, width=96)
     assert depth["constant_depth_floor"].keys() == depth["metrics"].keys()
     assert depth["constant_depth_floor"] == pytest.approx(floor, rel=1e-9, abs=1e-12)
-    assert "| constant depth floor, synthetic (test) | " + " | ".join(
-        f"{floor[k]:.3f}" for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")) + " |" in table
+    assert (
+        "| constant depth floor, synthetic (test) | "
+        + " | ".join(f"{floor[k]:.3f}" for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"))
+        + " |"
+        in table
+    )
     assert RANDOM_WEIGHTS_NOTE in table and metrics["notes"] == [RANDOM_WEIGHTS_NOTE]
 
     export = tmp_path / "export"
@@ -93,11 +97,15 @@ def test_evaluate_export_load_infer(runs: dict[str, Path], data: Path, tmp_path:
     assert "adapter_model.safetensors" in result.stdout and "MB" in result.stdout  # sizes printed
     adapter = load_file(export / "adapters" / "default" / "adapter_model.safetensors")
     allowed = (".dvlora_A", ".dvlora_B", ".dvlora_u", ".dvlora_v", ".dvlora_neck.", ".conv_depth_")
-    assert adapter and all(any(m in k for m in allowed) for k in adapter), [k for k in adapter if not any(m in k for m in allowed)]
+    assert adapter and all(any(m in k for m in allowed) for k in adapter), [
+        k for k in adapter if not any(m in k for m in allowed)
+    ]
     assert any(".conv_depth_1." in k for k in adapter) and not any(".default" in k for k in adapter)
     assert (export / "README.md").read_text().count("## ") >= 4
 
-    images = torch.stack([torch.from_numpy(np.asarray(_frame(i), dtype=np.float32) / 255).permute(2, 0, 1) for i in range(3)])
+    images = torch.stack(
+        [torch.from_numpy(np.asarray(_frame(i), dtype=np.float32) / 255).permute(2, 0, 1) for i in range(3)]
+    )
     trained = load_model(run)  # straight from the run
     exported = load_model(export)
     merged = load_model(export, merged=True)
@@ -108,8 +116,21 @@ def test_evaluate_export_load_infer(runs: dict[str, Path], data: Path, tmp_path:
 
     video = _video(tmp_path / "clip.mp4")
     out = tmp_path / "infer"
-    result = _cli("infer", "--model", str(export), "--input", str(video), "--output", str(out), "--ply", "--video",
-                  "--format", "png", "npy", cwd=tmp_path)
+    result = _cli(
+        "infer",
+        "--model",
+        str(export),
+        "--input",
+        str(video),
+        "--output",
+        str(out),
+        "--ply",
+        "--video",
+        "--format",
+        "png",
+        "npy",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "frames/s" in result.stdout
     depths = sorted(out.glob("*_depth.npy"))
@@ -159,8 +180,20 @@ def test_two_adapters_share_one_depthnet_and_infer_picks_one(runs: dict[str, Pat
     Image.fromarray(_frame(0)).save(image)
     outs = {}
     for name in ("endoscope_a", "endoscope_b"):
-        result = _cli("infer", "--model", str(export), "--input", str(image), "--output", str(tmp_path / name),
-                      "--adapter", name, "--format", "npy", cwd=tmp_path)
+        result = _cli(
+            "infer",
+            "--model",
+            str(export),
+            "--input",
+            str(image),
+            "--output",
+            str(tmp_path / name),
+            "--adapter",
+            name,
+            "--format",
+            "npy",
+            cwd=tmp_path,
+        )
         assert result.returncode == 0, result.stderr[-3000:]
         outs[name] = np.load(tmp_path / name / "frame_depth.npy")
     assert not np.allclose(outs["endoscope_a"], outs["endoscope_b"])
@@ -250,14 +283,24 @@ def test_an_unevaluated_run_exports_the_pose_nets_intrinsics(runs: dict[str, Pat
     from PIL import Image
 
     Image.fromarray(_frame(0)).save(tmp_path / "frame.png")
-    result = _cli("infer", "--model", str(export), "--input", str(tmp_path / "frame.png"), "--output",
-                  str(tmp_path / "out"), "--ply", cwd=tmp_path)
+    result = _cli(
+        "infer",
+        "--model",
+        str(export),
+        "--input",
+        str(tmp_path / "frame.png"),
+        "--output",
+        str(tmp_path / "out"),
+        "--ply",
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert read_ply(tmp_path / "out" / "frame.ply").points.shape == (64 * 96, 3)
 
 
-def test_a_run_folders_metrics_json_does_not_give_the_models_intrinsics(runs: dict[str, Path], data: Path,
-                                                                        tmp_path: Path) -> None:
+def test_a_run_folders_metrics_json_does_not_give_the_models_intrinsics(
+    runs: dict[str, Path], data: Path, tmp_path: Path
+) -> None:
     # a resumed run folder can hold the previous run's metrics.json: its intrinsics are not this model's
     run = tmp_path / "run"
     shutil.copytree(runs["a"], run)
@@ -274,15 +317,24 @@ def test_infer_errors_name_the_file_without_a_traceback(runs: dict[str, Path], t
     Image.fromarray(_frame(0)).save(tmp_path / "frame.png")
     taken = tmp_path / "taken.png"
     taken.write_bytes(b"a file, not a folder")
-    result = _cli("infer", "--model", str(export), "--input", str(tmp_path / "frame.png"), "--output", str(taken),
-                  cwd=tmp_path)
+    result = _cli(
+        "infer", "--model", str(export), "--input", str(tmp_path / "frame.png"), "--output", str(taken), cwd=tmp_path
+    )
     line = no_traceback_one_line(result.stderr)
     assert result.returncode == 2 and f"--output {taken} is a file" in line, result.stderr
     adapter = export / "adapters" / "default" / "adapter_model.safetensors"
     adapter.write_bytes(adapter.read_bytes()[: adapter.stat().st_size // 2])
     with pytest.raises(ExportError, match=f"{adapter} is not a readable safetensors file"):
         load_model(export)
-    result = _cli("infer", "--model", str(export), "--input", str(tmp_path / "frame.png"), "--output",
-                  str(tmp_path / "out"), cwd=tmp_path)
+    result = _cli(
+        "infer",
+        "--model",
+        str(export),
+        "--input",
+        str(tmp_path / "frame.png"),
+        "--output",
+        str(tmp_path / "out"),
+        cwd=tmp_path,
+    )
     line = no_traceback_one_line(result.stderr)
     assert result.returncode == 2 and f"{adapter} is not a readable safetensors file" in line, result.stderr

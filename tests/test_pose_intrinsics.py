@@ -103,8 +103,13 @@ def test_gradients_reach_encoder_and_both_decoders(net: PoseIntrinsicsNet) -> No
     net.zero_grad()
     out = net(torch.rand(2, 3, H, W), torch.rand(2, 3, H, W))
     (out.T[:, :3, 3].sum() + out.axisangle.sum() + out.K[:, :2, :3].sum() / W).backward()
-    for name in ("encoder.conv1.weight", "pose_decoder.conv2.weight", "pose_decoder.squeeze.weight",
-                 "intrinsics_decoder.focal.weight", "intrinsics_decoder.offset.weight"):
+    for name in (
+        "encoder.conv1.weight",
+        "pose_decoder.conv2.weight",
+        "pose_decoder.squeeze.weight",
+        "intrinsics_decoder.focal.weight",
+        "intrinsics_decoder.offset.weight",
+    ):
         grad = dict(net.named_parameters())[name].grad
         assert grad is not None and grad.abs().sum() > 0, name
 
@@ -169,7 +174,9 @@ def test_encoder_sees_source_then_target(net: PoseIntrinsicsNet) -> None:
         net(source, target)
     finally:
         hook.remove()
-    torch.testing.assert_close(seen[0], torch.cat([source, target], dim=1))  # [f, 0], as BeileiCui/EndoDAC `trainer_end_to_end.py`
+    torch.testing.assert_close(
+        seen[0], torch.cat([source, target], dim=1)
+    )  # [f, 0], as BeileiCui/EndoDAC `trainer_end_to_end.py`
 
 
 def test_pose_and_intrinsics_are_float32_under_autocast(net: PoseIntrinsicsNet) -> None:

@@ -48,8 +48,9 @@ def _fake_tools(bin_dir: Path, pytest_exit: int) -> None:
 def test_ci_fails_when_the_suite_fails_or_collects_nothing(tmp_path: Path, pytest_exit: int, ci_exit: int) -> None:
     _fake_tools(tmp_path / "bin", pytest_exit)
     env = dict(os.environ, PATH=f"{tmp_path / 'bin'}:{os.environ['PATH']}", CI_VENV=str(tmp_path / "venv"))
-    result = subprocess.run(["bash", str(ROOT / ".ci" / "run")], env=env, capture_output=True, text=True, timeout=60,
-                            check=False)
+    result = subprocess.run(
+        ["bash", str(ROOT / ".ci" / "run")], env=env, capture_output=True, text=True, timeout=60, check=False
+    )
     assert result.returncode == ci_exit, result.stdout + result.stderr
 
 
@@ -61,15 +62,21 @@ def test_gitignore_ignores_virtual_environments() -> None:
 def test_nothing_cites_files_the_repository_does_not_hold() -> None:
     # the development notes the code was written from are not part of the repository
     pattern = re.compile(r"spec\s*§|_spec\.md|shared/specs|\.\./shared|spec JSON", re.IGNORECASE)
-    hits = [f"{p.relative_to(ROOT)}:{n}: {line.strip()}" for p in _text_files()
-            for n, line in enumerate(p.read_text(errors="replace").splitlines(), 1) if pattern.search(line)]
+    hits = [
+        f"{p.relative_to(ROOT)}:{n}: {line.strip()}"
+        for p in _text_files()
+        for n, line in enumerate(p.read_text(errors="replace").splitlines(), 1)
+        if pattern.search(line)
+    ]
     assert not hits, "\n".join(hits)
 
 
 def _required_modules() -> set[str]:
     """The project's packages and the import names of its declared dependencies."""
-    names = {re.split(r"[<>=\[ ;]", d, maxsplit=1)[0].lower() for d in
-             tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]}
+    names = {
+        re.split(r"[<>=\[ ;]", d, maxsplit=1)[0].lower()
+        for d in tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    }
     return {"dvlora", "endodac_recipe"} | {{"pillow": "PIL", "pyyaml": "yaml"}.get(n, n) for n in names}
 
 
@@ -84,9 +91,11 @@ def test_tests_read_only_files_of_the_repository_and_cannot_hide_failures() -> N
         for module in re.findall(r"importorskip\(\s*[\"']([\w.]+)", text):
             if module.split(".")[0] in required:
                 problems.append(f"{path.name}: importorskip({module!r}): a broken required package becomes a skip")
-        for bad, why in (("raises(Exception", "any error passes; name the type"),
-                         ('"/work/', "an absolute path to a development machine"),
-                         ("skipif(not ", "a missing fixture becomes a skip")):
+        for bad, why in (
+            ("raises(Exception", "any error passes; name the type"),
+            ('"/work/', "an absolute path to a development machine"),
+            ("skipif(not ", "a missing fixture becomes a skip"),
+        ):
             if bad in text:
                 problems.append(f"{path.name}: {bad} ({why})")
     assert not problems, problems
@@ -95,6 +104,11 @@ def test_tests_read_only_files_of_the_repository_and_cannot_hide_failures() -> N
 
 def test_benchmark_records_say_machine_date_and_command_not_how_they_were_made() -> None:
     pattern = re.compile(r"\bsession\b|device tool|\blent\b", re.IGNORECASE)
-    hits = [f"{p.relative_to(ROOT)}:{n}: {line.strip()}" for p in _text_files() if "benchmarks" in p.parts
-            for n, line in enumerate(p.read_text().splitlines(), 1) if pattern.search(line)]
+    hits = [
+        f"{p.relative_to(ROOT)}:{n}: {line.strip()}"
+        for p in _text_files()
+        if "benchmarks" in p.parts
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
     assert not hits, "\n".join(hits)

@@ -14,8 +14,14 @@ SCRIPT = ROOT / "benchmarks" / "run_gpu.sh"
 
 
 def _run(tmp_path: Path, **env: str) -> subprocess.CompletedProcess:
-    full = {**os.environ, "PYTHON": sys.executable, "DEVICE": "cpu", "OUT": str(tmp_path / "out"),
-            "OMP_NUM_THREADS": "1", **env}
+    full = {
+        **os.environ,
+        "PYTHON": sys.executable,
+        "DEVICE": "cpu",
+        "OUT": str(tmp_path / "out"),
+        "OMP_NUM_THREADS": "1",
+        **env,
+    }
     return subprocess.run(["bash", str(SCRIPT)], capture_output=True, text=True, env=full, timeout=1500)
 
 

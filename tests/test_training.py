@@ -45,8 +45,13 @@ def _initial_state(config: TrainConfig) -> dict[str, torch.Tensor]:
 
 def _group(name: str) -> str:
     for marker, group in (
-        (".dvlora_A.", "A"), (".dvlora_B.", "B"), (".dvlora_u.", "u"), (".dvlora_v.", "v"),
-        (".dvlora_neck.", "neck"), (".modules_to_save.", "decoders"), ("original_module", "frozen"),
+        (".dvlora_A.", "A"),
+        (".dvlora_B.", "B"),
+        (".dvlora_u.", "u"),
+        (".dvlora_v.", "v"),
+        (".dvlora_neck.", "neck"),
+        (".modules_to_save.", "decoders"),
+        ("original_module", "frozen"),
     ):
         if marker in name:
             return group
@@ -81,7 +86,9 @@ def test_one_step_changes_exactly_what_the_phase_trains(data: Path, tmp_path: Pa
         # B starts at 0, so A gets no gradient at the first step: A is checked in the resume test instead.
         if group == "A":
             continue
-        assert changed[group] == {True} or (group == "neck" and True in changed[group]), f"{phase}: {group} did not train"
+        assert changed[group] == {True} or (group == "neck" and True in changed[group]), (
+            f"{phase}: {group} did not train"
+        )
     for group in frozen:
         assert changed[group] == {False}, f"{phase}: {group} changed but is frozen"
 
@@ -124,15 +131,39 @@ def _cli(*args: str, cwd: Path) -> CommandResult:
 
 
 def _common_flags(data: Path) -> list[str]:
-    return ["--data", "synthetic", "--data-path", str(data), "--height", "64", "--width", "96", "--batch-size", "2",
-            "--num-workers", "0", "--evaluate", "off", "--seed", "7"]
+    return [
+        "--data",
+        "synthetic",
+        "--data-path",
+        str(data),
+        "--height",
+        "64",
+        "--width",
+        "96",
+        "--batch-size",
+        "2",
+        "--num-workers",
+        "0",
+        "--evaluate",
+        "off",
+        "--seed",
+        "7",
+    ]
 
 
 @pytest.mark.slow  # over 20 s on 2 cores (the default suite's budget is 10 min)
 def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path) -> None:
     # the long run takes flags; the short one the long run's saved config.yaml, edited, with a flag on top
-    long = _cli(*_common_flags(data), "--max-steps", "8", "--warmup-steps", "3", "--output-dir", str(tmp_path / "long"),
-                cwd=tmp_path)
+    long = _cli(
+        *_common_flags(data),
+        "--max-steps",
+        "8",
+        "--warmup-steps",
+        "3",
+        "--output-dir",
+        str(tmp_path / "long"),
+        cwd=tmp_path,
+    )
     assert long.returncode == 0, long.stderr[-3000:]
     options = yaml.safe_load((tmp_path / "long" / "config.yaml").read_text())
     options.update(max_steps=3, batch_size=99, output_dir=str(tmp_path / "short"))
@@ -153,7 +184,11 @@ def test_same_seed_exports_same_A_B_and_different_u_v(data: Path, tmp_path: Path
     saved = TrainConfig.from_yaml(tmp_path / "long" / "config.yaml")
     assert saved.optimisation.max_steps == 8 and saved.optimisation.warmup_steps == 3 and saved.optimisation.seed == 7
     short_config = TrainConfig.from_yaml(tmp_path / "short" / "config.yaml")
-    assert short_config.optimisation.max_steps == 3 and short_config.optimisation.batch_size == 2 and short_config.data.height == 64
+    assert (
+        short_config.optimisation.max_steps == 3
+        and short_config.optimisation.batch_size == 2
+        and short_config.data.height == 64
+    )
 
 
 @pytest.fixture(scope="module")
@@ -244,8 +279,15 @@ def _two_processes(*command: str, cwd: Path, **env: str) -> subprocess.Completed
     """Two CPU processes of ``command`` (a script or ``-m module``) through torchrun, as accelerate's CPU
     data parallel needs: ``accelerate launch --cpu`` starts one process whatever --num_processes says."""
     environment = dict(os.environ, PYTHONUNBUFFERED="1", ACCELERATE_USE_CPU="true", OMP_NUM_THREADS="1", **env)
-    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           *command], cwd=cwd, env=environment, capture_output=True, text=True, timeout=1200, check=False)
+    return subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", *command],
+        cwd=cwd,
+        env=environment,
+        capture_output=True,
+        text=True,
+        timeout=1200,
+        check=False,
+    )
 
 
 @pytest.mark.slow  # two processes through torchrun: 1-1.5 minutes on 2 cores
@@ -273,8 +315,18 @@ def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path
 
 def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    first = _cli(*_common_flags(data), "--max-steps", "2", "--warmup-steps", "1", "--evaluate", "on",
-                 "--output-dir", str(run), cwd=tmp_path)
+    first = _cli(
+        *_common_flags(data),
+        "--max-steps",
+        "2",
+        "--warmup-steps",
+        "1",
+        "--evaluate",
+        "on",
+        "--output-dir",
+        str(run),
+        cwd=tmp_path,
+    )
     assert first.returncode == 0, first.stderr[-3000:]
     # the evaluation after training: the paper's table printed and written, learned intrinsics in the export
     assert "| Abs Rel" in first.stdout and (run / "metrics.json").is_file() and (run / "metrics.md").is_file()
@@ -318,8 +370,9 @@ def test_a_run_written_before_the_option_groups_resumes(data: Path, tmp_path: Pa
     run.config.write_text(yaml.safe_dump(flat, sort_keys=False))
     state = load_checkpoint(run.checkpoint)
     save_checkpoint(run.checkpoint, {**state, "config": flat})
-    resumed, preset = resolve_arguments(train_parser().parse_args(["--output-dir", str(run.root), "--resume",
-                                                                   "--max-steps", "2"]))
+    resumed, preset = resolve_arguments(
+        train_parser().parse_args(["--output-dir", str(run.root), "--resume", "--max-steps", "2"])
+    )
     assert preset == "resume" and resumed == config.with_options(resume=True, max_steps=2)
     with pytest.raises(ValueError, match=r"other options \(batch_size: 2 -> 4\)"):
         train(resumed.with_options(batch_size=4), quiet=True)
@@ -368,8 +421,21 @@ def test_every_process_draws_new_augmentation_each_epoch(tmp_path: Path) -> None
         "from endodac_recipe.train import main\n"
         "sys.exit(main(sys.argv[1:]))\n"
     )
-    flags = [*_common_flags(small), "--max-steps", "4", "--warmup-steps", "2", "--batch-size", "4", "--export", "off",
-             "--lighting", "off", "--output-dir", str(tmp_path / "run")]
+    flags = [
+        *_common_flags(small),
+        "--max-steps",
+        "4",
+        "--warmup-steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--export",
+        "off",
+        "--lighting",
+        "off",
+        "--output-dir",
+        str(tmp_path / "run"),
+    ]
     result = _two_processes(str(script), *flags, cwd=tmp_path, DRAWS=str(tmp_path / "draws"))
     assert result.returncode == 0, result.stderr[-4000:]
     assert sorted(p.name for p in tmp_path.glob("draws.*")) == ["draws.0", "draws.1"]  # two processes loaded data
@@ -421,5 +487,7 @@ def test_weights_that_run_code_end_the_command_with_one_line(data: Path, tmp_pat
     _code(weights)
     result = _cli(*_common_flags(data), "--weights", str(weights), "--output-dir", str(tmp_path / "run"), cwd=tmp_path)
     line = no_traceback_one_line(result.stderr)
-    assert result.returncode == 2 and line.startswith(f"error: {weights} holds objects other than tensors"), result.stderr
+    assert result.returncode == 2 and line.startswith(f"error: {weights} holds objects other than tensors"), (
+        result.stderr
+    )
     assert not (tmp_path / "run").exists() and not Path(str(weights) + ".ran").exists()

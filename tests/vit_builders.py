@@ -81,7 +81,12 @@ class DinoLayoutViT(nn.Module):
     """A facebookresearch-DINOv2-layout ViT (``DinoVisionTransformer`` shape, no xFormers)."""
 
     def __init__(
-        self, dim: int = 64, depth: int = 4, heads: int = 2, patch_size: int = 14, img_size: int = 518,
+        self,
+        dim: int = 64,
+        depth: int = 4,
+        heads: int = 2,
+        patch_size: int = 14,
+        img_size: int = 518,
         num_register_tokens: int = 0,
     ) -> None:
         super().__init__()
@@ -136,8 +141,16 @@ def tiny_timm_vit(dim: int = 64, depth: int = 4, reg_tokens: int = 0, seed: int 
     """A small timm DINOv2-style ViT (patch 14, 518 positions, dynamic image size)."""
     torch.manual_seed(seed)
     return VisionTransformer(
-        img_size=518, patch_size=14, embed_dim=dim, depth=depth, num_heads=2, num_classes=0,
-        dynamic_img_size=True, init_values=1e-5, reg_tokens=reg_tokens, no_embed_class=reg_tokens > 0,
+        img_size=518,
+        patch_size=14,
+        embed_dim=dim,
+        depth=depth,
+        num_heads=2,
+        num_classes=0,
+        dynamic_img_size=True,
+        init_values=1e-5,
+        reg_tokens=reg_tokens,
+        no_embed_class=reg_tokens > 0,
     ).eval()
 
 
