@@ -43,9 +43,9 @@ HERE = Path(__file__).resolve().parent.parent
 
 # (label, tree: None = this one, build_system options, lighting)
 VARIANTS_HERE = [
-    ("default: batched frames", {}, True),
+    ("default: batched frames, channels-last", {}, True),
     ("per-frame calls (the old path)", {"batch_sources": False, "channels_last": False}, True),
-    ("batched frames + channels-last (opt-in)", {"channels_last": True}, True),
+    ("batched frames, NCHW", {"channels_last": False}, True),
     # AdamW's multi-tensor path (torch picks it by default only on CUDA): the same update, fewer kernels.
     ("batched frames + foreach AdamW", {"foreach": True}, True),
     ("default, lighting off", {}, False),

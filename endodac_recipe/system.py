@@ -112,8 +112,12 @@ class EndoDACSystem(nn.Module):
         batch_sources: call the pose and lighting networks once over all source frames (stacked along
             the batch, BatchNorm per frame) instead of once per frame; same losses up to float rounding.
         channels_last: feed the convolutional networks channels-last images; only with ``batch_sources``.
-            Off by default: on CPU (oneDNN) it changes some gradients by up to ~1 % relative to the
-            NCHW path, more than float rounding, so it stays an opt-in until that is understood.
+            On by default (1.28x against 1.16x for the NCHW batched step, 2 CPU threads:
+            ``benchmarks/README.md``). oneDNN blocks its channels-last convolutions differently, so some
+            gradients move by up to ~1 % (norm-relative) from the NCHW path's; that is float32 rounding of
+            an ill-conditioned objective, not another computation: against a float64 run of the same step,
+            the NCHW float32 path is itself up to ~14 % off on the optical-flow heads (their loss is ~1e-7
+            at the start, so their gradients are mostly cancellation), and channels-last is no further off.
     """
 
     def __init__(
@@ -128,7 +132,7 @@ class EndoDACSystem(nn.Module):
         min_depth: float = 0.1,
         max_depth: float = 150.0,
         batch_sources: bool = True,
-        channels_last: bool = False,
+        channels_last: bool = True,
     ) -> None:
         super().__init__()
         if (position is None) != (transform is None):
@@ -304,7 +308,7 @@ def adapt_depth_net(net: DepthNet, config: TrainConfig) -> nn.Module:
 
 
 def build_system(
-    config: TrainConfig, base: Optional[DepthNet] = None, *, batch_sources: bool = True, channels_last: bool = False
+    config: TrainConfig, base: Optional[DepthNet] = None, *, batch_sources: bool = True, channels_last: bool = True
 ) -> EndoDACSystem:
     """Every network of a run, with the run's seed (random encoders unless ``config.pose_weights``).
 

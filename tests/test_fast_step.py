@@ -3,10 +3,12 @@
 Both paths start from the same weights and take one full step (flow stage, its backward and AdamW step,
 main stage, its backward) on the same tiny float32 batch. Losses, every gradient and the BatchNorm running
 statistics must agree: losses within rtol 1e-4, running statistics within rtol 1e-4 / atol 1e-6, each
-gradient tensor within a relative error ||g_fast - g_plain|| / ||g_plain|| <= 1e-3 (the optical-flow heads
-start near zero, so the encoders' gradients are tiny and carry float32 cancellation of ~1e-4 relative);
-that is the float rounding of differently blocked convolutions. A wrong BatchNorm grouping or frame order
-gives errors of order 1.
+gradient tensor within a relative error ||g_fast - g_plain|| / ||g_plain|| <= 1e-3 for the batched NCHW
+path, <= 2e-2 for the default channels-last path. The optical-flow heads start near zero (flow loss ~1e-7),
+so the encoders' gradients are tiny and mostly float32 cancellation: the same kernels blocked over a larger
+batch move them by ~1e-4 relative, oneDNN's channels-last kernels by up to ~1.1e-2 (measured), while the
+NCHW float32 step is itself up to ~1.4e-1 off a float64 run of the same step on those heads. A wrong
+BatchNorm grouping or frame order gives errors of order 1.
 """
 
 from __future__ import annotations
@@ -64,14 +66,17 @@ def _step(system, config, batch):
     return record
 
 
-def _close(a: torch.Tensor, b: torch.Tensor, name: str) -> None:
+def _close(a: torch.Tensor, b: torch.Tensor, name: str, tolerance: float = 1e-3) -> None:
     error = float((b.double() - a.double()).norm() / a.double().norm().clamp_min(1e-30))
-    assert error <= 1e-3, f"{name}: relative error {error:.2e} > 1e-3"
+    assert error <= tolerance, f"{name}: relative error {error:.2e} > {tolerance:.0e}"
     assert b.shape == a.shape
 
 
-@pytest.mark.parametrize("lighting, intrinsics", [(True, "learn"), (False, "given")])
-def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics: str) -> None:
+@pytest.mark.parametrize(
+    "lighting, intrinsics, channels_last",
+    [(True, "learn", True), (True, "learn", False), (False, "given", True)],
+)
+def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics: str, channels_last: bool) -> None:
     config = quickstart_config(
         output_dir=str(tmp_path / "run"),
         height=64,
@@ -82,9 +87,10 @@ def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics
         warmup_steps=0,
     )
     plain = build_system(config, batch_sources=False, channels_last=False)
-    fast = build_system(config)
+    fast = build_system(config) if channels_last else build_system(config, channels_last=False)
     fast.load_state_dict(plain.state_dict())
-    assert fast.batch_sources and not plain.batch_sources
+    assert fast.batch_sources and not plain.batch_sources and fast.channels_last == channels_last
+    tolerance = 2e-2 if channels_last else 1e-3
     batch = _batch()
     expected, got = _step(plain, config, batch), _step(fast, config, batch)
     for stage in ("flow_loss", "main_loss") if lighting else ("main_loss",):
@@ -94,7 +100,7 @@ def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics
     for stage in ("flow_grads", "main_grads") if lighting else ("main_grads",):
         assert expected[stage].keys() == got[stage].keys() and expected[stage]
         for name, grad in expected[stage].items():
-            _close(grad, got[stage][name], name)
+            _close(grad, got[stage][name], name, tolerance)
     for name, value in expected["buffers"].items():
         if value.is_floating_point():
             torch.testing.assert_close(
@@ -102,7 +108,7 @@ def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics
             )
         else:
             assert torch.equal(got["buffers"][name], value), name
-    _close(expected["K"], got["K"], "K")
+    _close(expected["K"], got["K"], "K", tolerance)
 
 
 def test_grouped_batch_norm_equals_one_call_per_group() -> None:
