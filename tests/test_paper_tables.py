@@ -41,14 +41,18 @@ def test_an_ordering_inside_the_seed_spread_is_not_called_a_result():
     assert dict(expectations(rows))["endodac beats lora"] == "holds"
 
 
+def _smoke(out: Path, *flags: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    """``paper_tables.py --preset smoke --output OUT FLAGS...`` in a new interpreter; its stderr shown on failure."""
+    command = [sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "--preset", "smoke", "--output", str(out)]
+    result = subprocess.run([*command, *flags], timeout=timeout, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
 @pytest.mark.slow
 def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
     out = tmp_path / "tables"
-    subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "--preset", "smoke", "--output", str(out)],
-        check=True,
-        timeout=900,
-    )
+    _smoke(out, timeout=900)
     result = json.loads((out / "paper_tables.json").read_text())
     assert result["preset"] == "smoke" and result["machine"] and result["minutes"] > 0
     variants = [row["variant"] for row in result["rows"]]
@@ -76,51 +80,17 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
     png = (out / "paper_tables.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     # A second call reuses every finished part (foundation, data, rows) instead of training again.
-    again = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "paper_tables.py"), "--preset", "smoke", "--output", str(out)],
-        check=True,
-        timeout=300,
-        capture_output=True,
-        text=True,
-    )
+    again = _smoke(out, timeout=300)
     assert json.loads((out / "paper_tables.json").read_text())["rows"][5]["abs_rel"] == rows["endodac"]["abs_rel"]
     assert "foundation depth" not in again.stderr  # no training progress bar the second time
     # Another step budget writes its own rows and tables beside the preset's instead of reusing them.
-    subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "benchmarks" / "paper_tables.py"),
-            "--preset",
-            "smoke",
-            "--output",
-            str(out),
-            "--steps",
-            "2",
-            "--variants",
-            "constant",
-            "lora",
-        ],
-        check=True,
-        timeout=600,
-    )
+    _smoke(out, "--steps", "2", "--variants", "constant", "lora")
     other = json.loads((out / "paper_tables-2steps.json").read_text())
     assert other["steps"] == 2 and [r["variant"] for r in other["rows"]] == ["constant", "lora"]
     assert (out / "rows" / "lora-s0-2steps.json").is_file() and (out / "rows" / "lora-s0-3steps.json").is_file()
     assert json.loads((out / "paper_tables.json").read_text())["steps"] == 3  # the preset's tables are untouched
     # --retime times every finished row's inference again in one process and rewrites the tables.
-    subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "benchmarks" / "paper_tables.py"),
-            "--preset",
-            "smoke",
-            "--output",
-            str(out),
-            "--retime",
-        ],
-        check=True,
-        timeout=600,
-    )
+    _smoke(out, "--retime")
     retimed = {r["variant"]: r for r in json.loads((out / "paper_tables.json").read_text())["rows"]}
     for variant in ("zero_shot", "endodac"):
         assert all(run["inference_retimed"] for run in retimed[variant]["runs"])
