@@ -43,13 +43,17 @@ HERE = Path(__file__).resolve().parent.parent
 
 # (label, tree: None = this one, build_system options, lighting)
 VARIANTS_HERE = [
-    ("default: batched frames, channels-last", {}, True),
-    ("per-frame calls (the old path)", {"batch_sources": False, "channels_last": False}, True),
+    ("default: batched frames, channels-last, fused AdamW", {}, True),
+    (
+        "per-frame calls, NCHW, AdamW loop (the old path)",
+        {"batch_sources": False, "channels_last": False, "fused": False},
+        True,
+    ),
     ("batched frames, NCHW", {"channels_last": False}, True),
-    # AdamW's multi-tensor path (torch picks it by default only on CUDA): the same update, fewer kernels.
-    ("batched frames + foreach AdamW", {"foreach": True}, True),
+    # AdamW's per-tensor loop (torch's CPU default) in place of the fused kernel: the same update.
+    ("default with the AdamW loop", {"fused": False}, True),
     ("default, lighting off", {}, False),
-    ("per-frame calls, lighting off", {"batch_sources": False, "channels_last": False}, False),
+    ("per-frame calls, lighting off", {"batch_sources": False, "channels_last": False, "fused": False}, False),
 ]
 
 
@@ -79,12 +83,12 @@ def _worker(spec: dict) -> None:
     )
     torch.manual_seed(0)
     options = dict(spec["options"])
-    foreach = options.pop("foreach", None)
+    fused = options.pop("fused", None)
     system = build_system(config, **options).to(device)
     main_opt, flow_opt = build_optimizers(system, config)
     for group in [g for opt in (main_opt, flow_opt) if opt is not None for g in opt.param_groups]:
-        if foreach is not None:
-            group["foreach"] = foreach
+        if fused is not None:  # AdamW.step reads the group's flag at every step
+            group["fused"] = fused
     # A --baseline-tree from before the option groups (e.g. 5c24284) has a flat config.
     data, optimisation = (config.data, config.optimisation) if hasattr(config, "optimisation") else (config, config)
     b, h, w = optimisation.batch_size, data.height, data.width

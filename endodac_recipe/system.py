@@ -147,6 +147,13 @@ class EndoDACSystem(nn.Module):
         self.max_depth = max_depth
         self.batch_sources = batch_sources
         self.channels_last = channels_last and batch_sources
+        if self.channels_last:
+            # The convolution weights channels-last too: else every call of a channels-last convolution
+            # first copies its weight into that layout (measured: the 512-channel 3x3 weights' copies alone
+            # were ~50 ms of a 3.8 s step, 2 CPU threads).
+            for net in (pose, position, transform):
+                if net is not None:
+                    net.to(memory_format=torch.channels_last)
 
     @property
     def lighting(self) -> bool:

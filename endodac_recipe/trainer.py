@@ -84,13 +84,26 @@ def build_optimizers(system: EndoDACSystem, config: TrainConfig):
     flow_params = [p for p in system.position.parameters() if p.requires_grad] if system.lighting else []
     flow_ids = {id(p) for p in flow_params}
     main_params = [p for p in system.parameters() if p.requires_grad and id(p) not in flow_ids]
-    main = torch.optim.AdamW(main_params, lr=config.optimisation.lr, weight_decay=config.optimisation.weight_decay)
-    flow = (
-        torch.optim.AdamW(flow_params, lr=config.optimisation.flow_lr, weight_decay=config.optimisation.weight_decay)
-        if flow_params
-        else None
-    )
+    weight_decay = config.optimisation.weight_decay
+    main = adamw(main_params, lr=config.optimisation.lr, weight_decay=weight_decay)
+    flow = adamw(flow_params, lr=config.optimisation.flow_lr, weight_decay=weight_decay) if flow_params else None
     return main, flow
+
+
+def adamw(params: list[torch.nn.Parameter], *, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW, fused (one kernel per tensor) where this torch has the fused kernel for the parameters' device.
+
+    The same update as the default per-tensor loop, to float rounding; on the quickstart's 402 tensors one
+    step takes 28 ms fused against 167 ms (2 CPU threads, ``benchmarks/README.md``). torch < 2.4 has no
+    fused CPU kernel and gets the default. The fused kernel pairs each parameter with its gradient in
+    memory order, so a gradient must have its parameter's layout: autograd gives it that (channels-last
+    weights get channels-last gradients); a gradient assigned by hand in another layout is updated wrongly
+    by torch 2.14's CPU kernel, without an error.
+    """
+    try:
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
 
 
 def prepare_run(config: TrainConfig, run: Run, accelerator: Accelerator) -> tuple[DepthNet, Optional[dict]]:

@@ -128,3 +128,48 @@ def test_grouped_batch_norm_equals_one_call_per_group() -> None:
     assert not any("forward" in vars(m) for m in net.modules())  # the patch is removed on exit
     with pytest.raises(ValueError, match="equal groups"), GroupedBatchNorm(net, 4):
         net(torch.cat(chunks))
+
+
+def test_the_fast_system_keeps_its_convolution_weights_channels_last(tmp_path) -> None:
+    config = quickstart_config(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=True)
+    fast, plain = build_system(config), build_system(config, channels_last=False)
+    for system, layout in ((fast, torch.channels_last), (plain, torch.contiguous_format)):
+        for net in (system.pose, system.position, system.transform):
+            weights = [m.weight for m in net.modules() if isinstance(m, nn.Conv2d)]
+            assert weights and all(w.is_contiguous(memory_format=layout) for w in weights)
+    # the weights themselves are the same numbers in either layout
+    for (name, a), b in zip(plain.state_dict().items(), fast.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def _layout(t: torch.Tensor) -> list[tuple[int, int]]:
+    """(size, stride) of the dimensions longer than 1: what decides where each element lies in memory."""
+    return [(n, st) for n, st in zip(t.shape, t.stride()) if n > 1]
+
+
+def test_build_optimizers_are_fused_and_update_as_the_per_tensor_loop(tmp_path) -> None:
+    """The fused AdamW kernel takes the same step as torch's per-tensor loop (float32 rounding), on the
+    gradients a real step gives: autograd returns each gradient in its parameter's layout, channels-last
+    included, which the fused kernel needs (torch 2.14's CPU kernel silently mis-pairs elements otherwise)."""
+    config = quickstart_config(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=True)
+    system = build_system(config)
+    main_opt, flow_opt = build_optimizers(system, config)
+    assert main_opt.defaults["fused"] and flow_opt.defaults["fused"]
+    batch = _batch()
+    for stage, opt in (("flow", flow_opt), ("main", main_opt)):
+        params = opt.param_groups[0]["params"]
+        copies = [nn.Parameter(p.detach().clone()) for p in params]
+        group = opt.param_groups[0]
+        loop = torch.optim.AdamW(copies, lr=group["lr"], weight_decay=group["weight_decay"], foreach=False)
+        for _ in range(2):
+            system.set_stage_modes(stage)
+            opt.zero_grad(set_to_none=True)
+            system(batch, stage).loss.backward()
+            for p, q in zip(params, copies):
+                assert p.grad is None or _layout(p.grad) == _layout(p)
+                q.grad = None if p.grad is None else p.grad.clone()
+            start = [p.detach().clone() for p in params]
+            opt.step(), loop.step()
+            assert not all(torch.equal(p, s) for p, s in zip(params, start)), stage
+            for p, q in zip(params, copies):
+                torch.testing.assert_close(p.detach(), q.detach(), rtol=1e-5, atol=1e-7)
