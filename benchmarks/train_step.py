@@ -16,6 +16,8 @@ forward + backward of each network alone at the step's batch shapes, train mode.
     python benchmarks/train_step.py                                  # quickstart config, this tree
     python benchmarks/train_step.py --baseline-tree /work/wt-baseline  # + today's code, side by side
     python benchmarks/train_step.py --config paper --repeats 2       # ViT-B, 256x320, batch 8
+    python benchmarks/train_step.py --config paper --variants default --baseline-tree /work/wt-baseline
+    python benchmarks/train_step.py --variants lighting-on --only "batched frames, NCHW"  # a subset
     python benchmarks/train_step.py --device cuda --dtype bf16 --config paper
 
 Configs: quickstart (ViT-S, 128x160, batch 4), paper (ViT-B, 256x320, batch 8), tiny (ViT-S, 64x96,
@@ -294,6 +296,13 @@ def main(argv: list[str] | None = None) -> None:
         choices=["all", "default", "lighting-on"],
         help="default: only this tree's default (and the baseline tree)",
     )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        metavar="TEXT",
+        help="keep only this tree's variants whose label contains a TEXT",
+    )
     parser.add_argument("--markdown", type=Path, default=None, help="also write the table to this file")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -322,6 +331,10 @@ def main(argv: list[str] | None = None) -> None:
         if args.variants == "default"
         else VARIANTS_HERE[:4]
     )
+    if args.only:
+        chosen = [v for v in chosen if any(text in v[0] for text in args.only)]
+        if not chosen:
+            parser.error(f"--only {args.only} matches none of: " + "; ".join(v[0] for v in VARIANTS_HERE))
     for label, options, lighting in chosen:
         plan.append((label, HERE, dict(common, options=options, lighting=lighting, dtype=args.dtype)))
     if args.compare_dtypes:
