@@ -111,9 +111,12 @@ class EndoDACSystem(nn.Module):
         weights: loss weights; min_depth / max_depth: the disparity parameterisation.
         batch_sources: call the pose and lighting networks once over all source frames (stacked along
             the batch, BatchNorm per frame) instead of once per frame; same losses up to float rounding.
-        channels_last: feed the convolutional networks channels-last images; only with ``batch_sources``.
-            On by default (1.28x against 1.16x for the NCHW batched step, 2 CPU threads:
-            ``benchmarks/README.md``). oneDNN blocks its channels-last convolutions differently, so some
+        channels_last: feed the convolutional networks channels-last images and make their weights
+            channels-last (``pose``, ``position`` and ``transform`` are converted in place); only with
+            ``batch_sources``. On by default: against the step before batching, 1.20x with it and 1.17x
+            without at the quickstart config, 0.96x at the paper's 256x320 where channels-last weight
+            gradients are slower (2 CPU threads, ``benchmarks/README.md``; gaps of ~3 % are inside the
+            run-to-run spread). oneDNN blocks its channels-last convolutions differently, so some
             gradients move by up to ~1 % (norm-relative) from the NCHW path's; that is float32 rounding of
             an ill-conditioned objective, not another computation: against a float64 run of the same step,
             the NCHW float32 path is itself up to ~14 % off on the optical-flow heads (their loss is ~1e-7

@@ -75,35 +75,63 @@ class TrainResult:
         return TrainedRun(Run(self.run_dir), self.system, config, self.steps)
 
 
-def build_optimizers(system: EndoDACSystem, config: TrainConfig):
+def build_optimizers(system: EndoDACSystem, config: TrainConfig, device: Optional[torch.device] = None):
     """The paper's two AdamW optimisers: flow network; everything else that trains.
 
     Built over every adapter tensor before the DV-LoRA phase is set (the rule in ``dvlora.phase``), so
-    u and v train after the warm-up.
+    u and v train after the warm-up. ``device`` is where the parameters will train (the trainer passes
+    accelerate's device, since it builds them before accelerate moves the networks); by default where
+    they are now. It decides whether the fused kernel is used (:func:`fused_adamw_runs_on`).
     """
     flow_params = [p for p in system.position.parameters() if p.requires_grad] if system.lighting else []
     flow_ids = {id(p) for p in flow_params}
     main_params = [p for p in system.parameters() if p.requires_grad and id(p) not in flow_ids]
-    weight_decay = config.optimisation.weight_decay
-    main = adamw(main_params, lr=config.optimisation.lr, weight_decay=weight_decay)
-    flow = adamw(flow_params, lr=config.optimisation.flow_lr, weight_decay=weight_decay) if flow_params else None
+    fused = fused_adamw_runs_on(device if device is not None else next(system.parameters()).device)
+    options = dict(weight_decay=config.optimisation.weight_decay, fused=fused)
+    main = adamw(main_params, lr=config.optimisation.lr, **options)
+    flow = adamw(flow_params, lr=config.optimisation.flow_lr, **options) if flow_params else None
     return main, flow
 
 
-def adamw(params: list[torch.nn.Parameter], *, lr: float, weight_decay: float) -> torch.optim.AdamW:
-    """AdamW, fused (one kernel per tensor) where this torch has the fused kernel for the parameters' device.
+def fused_adamw_runs_on(device: torch.device) -> bool:
+    """Whether torch's fused AdamW kernel serves parameters on ``device``.
 
-    The same update as the default per-tensor loop, to float rounding; on the quickstart's 402 tensors one
-    step takes 28 ms fused against 167 ms (2 CPU threads, ``benchmarks/README.md``). torch < 2.4 has no
-    fused CPU kernel and gets the default. The fused kernel pairs each parameter with its gradient in
-    memory order, so a gradient must have its parameter's layout: autograd gives it that (channels-last
-    weights get channels-last gradients); a gradient assigned by hand in another layout is updated wrongly
-    by torch 2.14's CPU kernel, without an error.
+    CUDA and CPU from torch 2.4: the first torch with a CPU kernel, and the first whose constructor leaves
+    the device check to the first step (so parameters built on the CPU and moved by accelerate afterwards
+    are accepted). Decided here from the device, not by trying the constructor, because the constructor
+    sees the parameters before they move.
     """
-    try:
-        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
-    except (RuntimeError, ValueError):
-        return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    major, minor = (int(part) for part in torch.__version__.split(".")[:2])
+    return device.type in ("cpu", "cuda") and (major, minor) >= (2, 4)
+
+
+def adamw(params: list[torch.nn.Parameter], *, lr: float, weight_decay: float, fused: bool) -> torch.optim.AdamW:
+    """AdamW, fused (one kernel per tensor) or torch's default per-tensor loop.
+
+    The same update, to float rounding; on the quickstart's 402 tensors one step takes 28 ms fused against
+    167 ms (2 CPU threads, ``benchmarks/README.md``). The fused kernel pairs each parameter with its
+    gradient and moments in memory order, so they must share the parameter's layout: autograd gives the
+    gradients that (channels-last weights get channels-last gradients) and :func:`load_optimizer_state`
+    brings a checkpoint's moments to it; a tensor in another layout is updated wrongly by torch 2.14's CPU
+    kernel, without an error.
+    """
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused or None)
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
+    """Load a checkpoint's optimiser state, keeping this run's kernel choice and each parameter's layout.
+
+    ``Optimizer.load_state_dict`` takes the saved groups' flags as they were: a checkpoint written before
+    the fused kernel (or on a device without it) says ``fused: None``, and one written before the conv
+    weights were channels-last holds NCHW moments. The kernel flags are this run's, and every moment
+    tensor is copied into its parameter's layout (the fused kernel would mis-pair elements otherwise).
+    """
+    flags = {key: optimizer.defaults[key] for key in ("fused", "foreach") if key in optimizer.defaults}
+    optimizer.load_state_dict({**state, "param_groups": [{**g, **flags} for g in state["param_groups"]]})
+    for param, slots in optimizer.state.items():
+        for key, value in slots.items():
+            if torch.is_tensor(value) and value.shape == param.shape and value.stride() != param.stride():
+                slots[key] = torch.empty_like(param, dtype=value.dtype).copy_(value)
 
 
 def prepare_run(config: TrainConfig, run: Run, accelerator: Accelerator) -> tuple[DepthNet, Optional[dict]]:
@@ -161,7 +189,7 @@ class Trainer:
         base, saved = prepare_run(config, self.run, self.accelerator)
         self.system = build_system(config, base)
         self.trainable = set(ever_trainable(self.system))
-        self.main_opt, self.flow_opt = build_optimizers(self.system, config)
+        self.main_opt, self.flow_opt = build_optimizers(self.system, config, self.accelerator.device)
         self.loader = DataLoader(
             self.dataset,
             batch_size=config.optimisation.batch_size,
@@ -207,10 +235,10 @@ class Trainer:
         :meth:`_distribute`, which needs the prepared optimiser.
         """
         load_trainable_state(self.system, saved["trained"], self.trainable)
-        self.main_opt.load_state_dict(saved["optimizers"]["main"])
+        load_optimizer_state(self.main_opt, saved["optimizers"]["main"])
         self.main_sched.load_state_dict(saved["schedulers"]["main"])
         if self.flow_opt is not None:
-            self.flow_opt.load_state_dict(saved["optimizers"]["flow"])
+            load_optimizer_state(self.flow_opt, saved["optimizers"]["flow"])
             self.flow_sched.load_state_dict(saved["schedulers"]["flow"])
         self.step, self.epoch, self.batch_in_epoch = saved["step"], saved["epoch"], saved["batch_in_epoch"]
         set_rng_state(saved["rng"])

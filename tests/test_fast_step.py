@@ -23,7 +23,7 @@ from endodac_recipe.config import quickstart_config
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
 from endodac_recipe.system import build_system
-from endodac_recipe.trainer import build_optimizers
+from endodac_recipe.trainer import build_optimizers, fused_adamw_runs_on
 
 
 def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0, -1, 1)) -> TrainBatch:
@@ -154,7 +154,10 @@ def test_build_optimizers_are_fused_and_update_as_the_per_tensor_loop(tmp_path) 
     config = quickstart_config(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=True)
     system = build_system(config)
     main_opt, flow_opt = build_optimizers(system, config)
-    assert main_opt.defaults["fused"] and flow_opt.defaults["fused"]
+    fused = True if fused_adamw_runs_on(torch.device("cpu")) else None  # torch < 2.4 has no CPU kernel
+    assert main_opt.defaults["fused"] is fused and flow_opt.defaults["fused"] is fused
+    # decided from the device the parameters will train on, not from where they are when built
+    assert all(opt.defaults["fused"] is None for opt in build_optimizers(system, config, torch.device("xla")))
     batch = _batch()
     for stage, opt in (("flow", flow_opt), ("main", main_opt)):
         params = opt.param_groups[0]["params"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +22,7 @@ from endodac_recipe.data.errors import DataError
 from endodac_recipe.run import Run as RunFiles
 from endodac_recipe.run import load_trained_system
 from endodac_recipe.system import build_system
-from endodac_recipe.trainer import TrainingDivergedError, train
+from endodac_recipe.trainer import TrainingDivergedError, fused_adamw_runs_on, train
 from recipe_fixtures import (
     TINY_SYNTHETIC,
     CommandResult,
@@ -491,3 +492,32 @@ def test_weights_that_run_code_end_the_command_with_one_line(data: Path, tmp_pat
         result.stderr
     )
     assert not (tmp_path / "run").exists() and not Path(str(weights) + ".ran").exists()
+
+
+def test_a_checkpoint_from_before_the_fused_kernel_resumes_as_one_from_now(data: Path, tmp_path: Path) -> None:
+    """A checkpoint written before the fused AdamW and the channels-last conv weights (its groups say
+    ``fused: None``, its moments are NCHW) continues exactly as today's checkpoint of the same run: the
+    trainer keeps its own kernel choice and copies each moment into its parameter's layout (the fused CPU
+    kernel pairs elements in memory order, so an NCHW moment would silently give another update)."""
+    train(tiny_config(data, tmp_path / "now", max_steps=2), quiet=True)
+    shutil.copytree(tmp_path / "now", tmp_path / "old")
+    old = RunFiles(tmp_path / "old")
+    state = load_checkpoint(old.checkpoint)
+    relaid = 0
+    for saved in state["optimizers"].values():
+        for group in saved["param_groups"]:
+            group["fused"] = None
+        for slots in saved["state"].values():
+            for key in ("exp_avg", "exp_avg_sq"):
+                nchw = slots[key].contiguous()
+                relaid += nchw.stride() != slots[key].stride()
+                slots[key] = nchw
+    assert relaid > 0, "the checkpoint holds no channels-last moment: nothing would be tested"
+    save_checkpoint(old.checkpoint, state)
+    for name in ("now", "old"):
+        train(tiny_config(data, tmp_path / name, max_steps=3, resume=True), quiet=True)
+    a, b = _trained(tmp_path / "now"), _trained(tmp_path / "old")
+    different = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not different, f"{len(different)} tensors differ after resuming the old checkpoint, e.g. {different[:3]}"
+    fused = {g["fused"] for s in load_checkpoint(old.checkpoint)["optimizers"].values() for g in s["param_groups"]}
+    assert fused == {True if fused_adamw_runs_on(torch.device("cpu")) else None}
