@@ -81,15 +81,22 @@ def build_optimizers(system: EndoDACSystem, config: TrainConfig, device: Optiona
     Built over every adapter tensor before the DV-LoRA phase is set (the rule in ``dvlora.phase``), so
     u and v train after the warm-up. ``device`` is where the parameters will train (the trainer passes
     accelerate's device, since it builds them before accelerate moves the networks); by default where
-    they are now. It decides whether the fused kernel is used (:func:`fused_adamw_runs_on`).
+    they are now. Where torch has the fused kernel for that device (:func:`fused_adamw_runs_on`) both use
+    it: the same update as the per-tensor loop, to float rounding; on the quickstart's 402 tensors one
+    step takes 28 ms fused against 167 ms (2 CPU threads, ``benchmarks/README.md``). The fused kernel pairs
+    each parameter with its gradient and moments in memory order, so they must share the parameter's
+    layout: autograd gives the gradients that (channels-last weights get channels-last gradients) and
+    :func:`load_optimizer_state` brings a checkpoint's moments to it; a tensor in another layout is
+    updated wrongly by torch 2.14's CPU kernel, without an error.
     """
     flow_params = [p for p in system.position.parameters() if p.requires_grad] if system.lighting else []
     flow_ids = {id(p) for p in flow_params}
     main_params = [p for p in system.parameters() if p.requires_grad and id(p) not in flow_ids]
     fused = fused_adamw_runs_on(device if device is not None else next(system.parameters()).device)
-    options = dict(weight_decay=config.optimisation.weight_decay, fused=fused)
-    main = adamw(main_params, lr=config.optimisation.lr, **options)
-    flow = adamw(flow_params, lr=config.optimisation.flow_lr, **options) if flow_params else None
+    # fused=None, not False, where it does not run: torch then picks its default (foreach on CUDA).
+    options = dict(weight_decay=config.optimisation.weight_decay, fused=fused or None)
+    main = torch.optim.AdamW(main_params, lr=config.optimisation.lr, **options)
+    flow = torch.optim.AdamW(flow_params, lr=config.optimisation.flow_lr, **options) if flow_params else None
     return main, flow
 
 
@@ -101,21 +108,7 @@ def fused_adamw_runs_on(device: torch.device) -> bool:
     are accepted). Decided here from the device, not by trying the constructor, because the constructor
     sees the parameters before they move.
     """
-    major, minor = (int(part) for part in torch.__version__.split(".")[:2])
-    return device.type in ("cpu", "cuda") and (major, minor) >= (2, 4)
-
-
-def adamw(params: list[torch.nn.Parameter], *, lr: float, weight_decay: float, fused: bool) -> torch.optim.AdamW:
-    """AdamW, fused (one kernel per tensor) or torch's default per-tensor loop.
-
-    The same update, to float rounding; on the quickstart's 402 tensors one step takes 28 ms fused against
-    167 ms (2 CPU threads, ``benchmarks/README.md``). The fused kernel pairs each parameter with its
-    gradient and moments in memory order, so they must share the parameter's layout: autograd gives the
-    gradients that (channels-last weights get channels-last gradients) and :func:`load_optimizer_state`
-    brings a checkpoint's moments to it; a tensor in another layout is updated wrongly by torch 2.14's CPU
-    kernel, without an error.
-    """
-    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused or None)
+    return device.type in ("cpu", "cuda") and torch.__version__ >= "2.4"
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict[str, Any]) -> None:
