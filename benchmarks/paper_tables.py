@@ -73,7 +73,9 @@ ROWS: dict[str, dict[str, Any]] = {
     "endodac": {},
     "endodac_no_lighting": dict(lighting=False),
     "endodac_given_intrinsics": dict(intrinsics="given"),
-    "endodac_paper": dict(decoder_init="random", pose_input_order="source_target", pose_scale=1e-3),
+    "endodac_paper": dict(
+        decoder_init="random", pose_input_order="source_target", pose_scale=1e-3, appearance_flow_start=0
+    ),
 }
 #: What the project changes from the reference for every row but ``endodac_paper`` (measured in
 #: benchmarks/README.md, "Why the adapted rows did not learn"; listed in docs/fidelity.md).
@@ -90,6 +92,11 @@ PROTOCOLS = ("median_scaled", "aligned")
 INTRINSICS = ("fx", "fy", "cx", "cy")
 #: EndoDAC's DV-LoRA warm-up: 5000 optimiser steps (paper §3.1), capped here by a row's budget.
 PAPER_WARMUP_STEPS = 5000
+#: The project's start of the appearance flow (every row but ``endodac_paper``, whose appearance flow trains from
+#: the first step as in the reference): after this share of the budget, so that the optical flow has learned to
+#: register the frames before the appearance flow may change the target (benchmarks/README.md, "the lighting
+#: modules' collapse").
+APPEARANCE_FLOW_START_SHARE = 0.5
 
 
 def base_variant(variant: str) -> str:
@@ -177,6 +184,11 @@ def warmup_steps(preset: Preset) -> int:
     return min(PAPER_WARMUP_STEPS, preset.steps)
 
 
+def appearance_flow_start(preset: Preset) -> int:
+    """The step from which a row's appearance flow trains (the rows that do not set it)."""
+    return int(preset.steps * APPEARANCE_FLOW_START_SHARE)
+
+
 def row_config(
     variant: str, preset: Preset, foundation: Foundation, target: Path, run_dir: Path, seed: int
 ) -> TrainConfig:
@@ -207,6 +219,7 @@ def row_config(
         evaluate=False,
         export=False,
         **ADAPTED,
+        appearance_flow_start=appearance_flow_start(preset),
     )
     values.update(ROWS[base_variant(variant)])
     return TrainConfig.from_dict(values)
@@ -280,7 +293,9 @@ def _train_with_curve(config: TrainConfig, steps: int, points: int, target: Path
     run = Run(Path(config.run.output_dir))
     path = run.root / "paper_curve.json"
     curve = (
-        json.loads(path.read_text()) if path.is_file() else {"val": [], "photometric": [], "motion": [], "seconds": 0.0}
+        json.loads(path.read_text())
+        if path.is_file()
+        else {"val": [], "photometric": [], "motion": [], "refined_change": [], "seconds": 0.0}
     )
     marks = sorted({max(1, round(steps * (i + 1) / points)) for i in range(points)})
     result = None
@@ -291,6 +306,7 @@ def _train_with_curve(config: TrainConfig, steps: int, points: int, target: Path
         result = train(piece, stop_after=mark if mark < steps else None, quiet=True)
         curve["photometric"] += result.curves["photometric"]
         curve["motion"] += result.curves["motion"]
+        curve.setdefault("refined_change", []).extend(result.curves["refined_change"])
         curve["seconds"] += result.seconds
         model = model_of_run(result.system, piece, run.root)
         median, aligned = evaluate_depth(model, "synthetic", target, split="val", quiet=True)

@@ -193,6 +193,12 @@ class OptimisationOptions(_Group):
     warmup_steps: int = _option(
         5000, "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000).", minimum=0
     )
+    appearance_flow_start: int = _option(
+        0,
+        "Step from which the appearance-flow network corrects the target; before it R = I_0 and the network does "
+        "not train, so the optical flow learns to register first (0: from the first step, as the reference).",
+        minimum=0,
+    )
     seed: int = _option(314, "Random seed (the reference's 314).")
     mixed_precision: Literal["no", "bf16", "fp16"] = _option("no", "accelerate mixed precision.")
 

@@ -67,6 +67,10 @@ class StageOutput:
         motion: scalar, the mean over pairs of |translation| / median scale-0 depth of the target (main
             stage): how far the predicted camera moves, relative to the scene, in one frame (a motionless
             pose gives 0, and then the warp does not depend on depth).
+        refined_change: scalar, the mean over source frames f of mean|R_f - I_0| / mean|I_f - I_0| (main stage
+            with the lighting modules): how far the appearance flow moved the target, relative to how much the
+            source differs from it. Near 0 it corrects lighting; near 1 it turns the target into the source,
+            and then a motionless camera explains the frames and the depth gets no signal.
     """
 
     loss: Tensor
@@ -75,6 +79,7 @@ class StageOutput:
     K: Optional[Tensor] = None
     warped: list[Tensor] = field(default_factory=list)
     motion: Optional[Tensor] = None
+    refined_change: Optional[Tensor] = None
 
 
 class _NoGrad(nn.Module):
@@ -148,6 +153,9 @@ class EndoDACSystem(nn.Module):
         self.pose = pose
         self.position = position
         self.transform = transform
+        #: False holds the appearance flow at zero (R = I_0; the transform network gets no gradient): the
+        #: trainer sets it from ``--appearance-flow-start``.
+        self.appearance_flow_on = True
         self.learn_intrinsics = learn_intrinsics
         self.weights = weights
         self.min_depth = min_depth
@@ -188,12 +196,13 @@ class EndoDACSystem(nn.Module):
         assert self.position is not None and self.transform is not None
         position = self.position if stage == "flow" else _NoGrad(self.position)
         transform = _NoGrad(self.transform) if stage == "flow" else self.transform
+        active = self.transform if self.appearance_flow_on else None
         target, target_aug = batch.frame(0), batch.frame(0, augmented=True)
         if self.batch_sources:
             sources = self._sources(batch)
             return compute_lighting_terms_batched(
                 self.position,
-                self.transform,
+                active,
                 target,
                 [batch.frame(f) for f in sources],
                 target_aug,
@@ -204,7 +213,7 @@ class EndoDACSystem(nn.Module):
         return [
             compute_lighting_terms(
                 position,
-                transform,
+                transform if self.appearance_flow_on else None,
                 target,
                 batch.frame(f),
                 target_aug=target_aug,
@@ -232,8 +241,11 @@ class EndoDACSystem(nn.Module):
         reprojection = ReprojectionTerms(
             target_pyramid=image_pyramid(target), disparities=tuple(disparities), reprojected=tuple(warped)
         )
+        refined_change = None
         if self.lighting:
-            breakdown = main_loss(reprojection, self._lighting_terms(batch, "main"), self.weights)
+            lighting = self._lighting_terms(batch, "main")
+            breakdown = main_loss(reprojection, lighting, self.weights)
+            refined_change = _refined_change(lighting, target, [batch.frame(f) for f in self._sources(batch)])
         else:
             breakdown = main_loss_without_lighting(reprojection, self.weights)
         return StageOutput(
@@ -243,6 +255,7 @@ class EndoDACSystem(nn.Module):
             K=used_K.detach() if used_K is not None else None,
             warped=[w_[0].detach() for w_ in warped],
             motion=_motion(T, depths[0]),
+            refined_change=refined_change,
         )
 
     def _reproject(
@@ -285,6 +298,16 @@ class EndoDACSystem(nn.Module):
         per_scale = [warp_image(source, depth.repeat(n, 1, 1, 1), K, inv_K, out.T).image for depth in depths]
         warped = [tuple(image[i * b : (i + 1) * b] for image in per_scale) for i in range(n)]
         return warped, K[(n - 1) * b :], out.T
+
+
+def _refined_change(lighting: list[LightingTerms], target: Tensor, sources: list[Tensor]) -> Tensor:
+    """Mean over sources f of mean|R_f^0 - I_0| / mean|I_f - I_0|: how far the appearance flow moved the target."""
+    with torch.no_grad():
+        ratios = [
+            (terms.refined[0] - target).abs().mean() / (source - target).abs().mean().clamp_min(1e-8)
+            for terms, source in zip(lighting, sources, strict=True)
+        ]
+        return torch.stack(ratios).mean()
 
 
 def _motion(T: Tensor, depth: Tensor) -> Tensor:

@@ -235,6 +235,7 @@ class Trainer:
         self.losses: list[float] = []
         self.photometric: list[float] = []
         self.motion: list[float] = []
+        self.refined_change: list[float] = []
         self.writer = None
         if self.accelerator.is_main_process:
             from torch.utils.tensorboard import SummaryWriter
@@ -294,6 +295,7 @@ class Trainer:
             self.flow_opt.zero_grad(set_to_none=True)
             self.accelerator.backward(flow_out.loss)
             self.flow_opt.step()
+        self.system.appearance_flow_on = self.step >= self.config.optimisation.appearance_flow_start
         self.system.set_stage_modes("main")
         out = self.model(batch, "main")
         loss = self._finite(out, "main")
@@ -307,6 +309,7 @@ class Trainer:
         self.losses.append(loss)
         self.photometric.append(float(out.breakdown.reprojection.detach()))
         self.motion.append(float(out.motion) if out.motion is not None else float("nan"))
+        self.refined_change.append(float(out.refined_change) if out.refined_change is not None else float("nan"))
         self.progress.update(1)
         return out, loss
 
@@ -415,7 +418,11 @@ class Trainer:
             photometric_end=float(np.mean(photometric[-5:])) if photometric else float("nan"),
             seconds=time.perf_counter() - self.started,
             system=self.system,
-            curves={"photometric": list(photometric), "motion": list(self.motion)},
+            curves={
+                "photometric": list(photometric),
+                "motion": list(self.motion),
+                "refined_change": list(self.refined_change),
+            },
         )
         if self.accelerator.is_main_process:
             summary = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(result).items() if k != "system"}
@@ -467,6 +474,8 @@ def _write_tensorboard(writer, step: int, out: StageOutput, optimizer, phases, b
         writer.add_scalar("dvlora/phase_vector", float(phases.phase == "vector"), step)
     if out.motion is not None:
         writer.add_scalar("motion/translation_over_depth", float(out.motion), step)
+    if out.refined_change is not None:
+        writer.add_scalar("lighting/refined_change", float(out.refined_change), step)
     if out.K is not None:
         h, w = batch.color.shape[-2:]
         K = out.K.float().mean(0)

@@ -11,6 +11,7 @@ from endodac_recipe.models.lighting import (
     AppearanceFlowNet,
     OpticalFlowNet,
     compute_lighting_terms,
+    compute_lighting_terms_batched,
     upsample_to,
 )
 
@@ -93,6 +94,24 @@ def test_lighting_terms_by_hand_for_a_constant_shift() -> None:
         torch.testing.assert_close(terms.appearance_flow[s], torch.full((1, 3, H, W), 0.2), atol=1e-6, rtol=0)
         torch.testing.assert_close(terms.refined[s], (target + 0.2 * expected_mask).clamp(max=1.0), atol=1e-6, rtol=0)
     assert terms.refined[0][..., 0, 2:].eq(1.0).all() and terms.refined[0][..., 0, :2].eq(0.9).all()
+
+
+def test_without_the_appearance_flow_the_refined_target_is_the_target_in_both_paths() -> None:
+    torch.manual_seed(4)
+    flow_net = OpticalFlowNet()
+    _constant_heads(flow_net, torch.tensor([0.0, 2.0]))
+    target, sources = torch.rand(2, 3, H, W), [torch.rand(2, 3, H, W) for _ in range(2)]
+    per_frame = [compute_lighting_terms(flow_net, None, target, s) for s in sources]
+    batched = compute_lighting_terms_batched(flow_net, None, target, sources, target, sources, train_position=False)
+    shift = torch.zeros(2, 2, H, W)
+    shift[:, 1] = 2.0
+    for source, one, many in zip(sources, per_frame, batched):
+        for terms in (one, many):
+            assert len(terms.refined) == len(terms.appearance_flow) == 4
+            for s in range(4):
+                assert terms.appearance_flow[s].eq(0).all() and torch.equal(terms.refined[s], target)
+            # the optical flow still registers the source: only the appearance flow is held
+            torch.testing.assert_close(terms.registration[0], flow_warp(source, shift), atol=1e-5, rtol=0)
 
 
 def test_network_inputs_are_in_the_reference_order(nets) -> None:

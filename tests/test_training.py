@@ -94,6 +94,22 @@ def test_one_step_changes_exactly_what_the_phase_trains(data: Path, tmp_path: Pa
         assert changed[group] == {False}, f"{phase}: {group} changed but is frozen"
 
 
+def test_the_appearance_flow_starts_at_its_step_and_a_resume_keeps_the_schedule(data: Path, tmp_path: Path) -> None:
+    steps = dict(max_steps=3, warmup_steps=5, appearance_flow_start=2)
+    config = tiny_config(data, tmp_path / "run", **steps)
+    before = _initial_state(config)
+    held = train(config, stop_after=2, quiet=True)
+    system, _, _ = load_trained_system(tmp_path / "run")
+    changed = _changed_groups(before, system)
+    assert changed["transform"] == {False}, "the appearance-flow network trained before its start"
+    assert True in changed["position"] and True in changed["pose"]
+    assert held.curves["refined_change"] == [0.0, 0.0]  # R = I_0 exactly while it is held
+    resumed = train(tiny_config(data, tmp_path / "run", resume=True, **steps), quiet=True)
+    assert resumed.steps == 3 and resumed.curves["refined_change"][0] > 0
+    system, _, _ = load_trained_system(tmp_path / "run")
+    assert True in _changed_groups(before, system)["transform"]
+
+
 def _trained(run: Path) -> dict[str, torch.Tensor]:
     return load_checkpoint(RunFiles(run).checkpoint)["trained"]
 

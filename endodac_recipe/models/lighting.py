@@ -242,7 +242,7 @@ class AppearanceFlowNet(_PairUNet):
 
 def compute_lighting_terms(
     position_net: OpticalFlowNet,
-    transform_net: AppearanceFlowNet,
+    transform_net: AppearanceFlowNet | None,
     target: Tensor,
     source: Tensor,
     target_aug: Tensor | None = None,
@@ -261,7 +261,8 @@ def compute_lighting_terms(
 
     Args:
         position_net: optical-flow network.
-        transform_net: appearance-flow network.
+        transform_net: appearance-flow network, or None to hold the appearance flow at zero (A = 0, R = I_0:
+            the ``--appearance-flow-start`` phase).
         target: (B, 3, H, W) un-augmented target I_0 = color(0, 0).
         source: (B, 3, H, W) un-augmented source I_f = color(f, 0).
         target_aug, source_aug: colour-augmented versions for the flow network's input; the
@@ -280,7 +281,10 @@ def compute_lighting_terms(
         reverse = position_net(target_in, source_in)
     registration = tuple(flow_warp(source, f) for f in forward.full_resolution(h, w))
     mask = occlusion_mask_from_flow(upsample_to(reverse.flow[0], h, w), occlusion_threshold).mask.detach()
-    appearance = transform_net(registration[0], target).full_resolution(h, w)
+    if transform_net is None:  # appearance flow held at zero: R = I_0
+        appearance = tuple(torch.zeros_like(target) for _ in registration)
+    else:
+        appearance = transform_net(registration[0], target).full_resolution(h, w)
     refined = tuple(torch.clamp(target + a * mask, 0.0, 1.0) for a in appearance)
     return LightingTerms(
         registration=registration,
@@ -298,7 +302,7 @@ def _stack(images: Sequence[Tensor], channels_last: bool) -> Tensor:
 
 def compute_lighting_terms_batched(
     position_net: OpticalFlowNet,
-    transform_net: AppearanceFlowNet,
+    transform_net: AppearanceFlowNet | None,
     target: Tensor,
     sources: Sequence[Tensor],
     target_aug: Tensor,
@@ -317,7 +321,7 @@ def compute_lighting_terms_batched(
     the per-frame order (forward, reverse for frame 1, then frame 2, ...).
 
     Args:
-        position_net, transform_net: the lighting networks.
+        position_net, transform_net: the lighting networks (``transform_net`` None: appearance flow held at zero).
         target: (B, 3, H, W) un-augmented target; target_aug its colour-augmented version.
         sources: N tensors (B, 3, H, W), the un-augmented source frames; sources_aug augmented.
         train_position: True in the flow stage (the optical flow gets gradients, the appearance flow
@@ -355,7 +359,9 @@ def compute_lighting_terms_batched(
     mask = occlusion_mask_from_flow(upsample_to(reverse0, h, w), occlusion_threshold).mask.detach()
     reg0 = registration[0].contiguous(memory_format=torch.channels_last) if channels_last else registration[0]
     target_in = target_n.contiguous(memory_format=torch.channels_last) if channels_last else target_n
-    if train_position:
+    if transform_net is None:  # appearance flow held at zero: R = I_0
+        appearance_flow = tuple(torch.zeros_like(target_n) for _ in registration)
+    elif train_position:
         with torch.no_grad():
             appearance_flow = transform_net(reg0, target_in).appearance_flow
     else:
