@@ -73,6 +73,8 @@ ROWS: dict[str, dict[str, Any]] = {
     "endodac": {},
     "endodac_no_lighting": dict(lighting=False),
     "endodac_given_intrinsics": dict(intrinsics="given"),
+    # diagnostic: the project's starts but the appearance flow from the first step (as the reference trains it)
+    "endodac_appearance_from_start": dict(appearance_flow_start=0),
     "endodac_paper": dict(
         decoder_init="random", pose_input_order="source_target", pose_scale=1e-3, appearance_flow_start=0
     ),
@@ -354,7 +356,10 @@ def _trained_row(
         "train_ms_per_step": 1000 * curve["seconds"] / max(1, steps) if curve else None,
         "steps": steps,
         "warmup_steps": config.optimisation.warmup_steps,
-        "options": {key: config.flat()[key] for key in (*ADAPTED, "adapter", "conv_neck", "lighting", "intrinsics")},
+        "options": {
+            key: config.flat()[key]
+            for key in (*ADAPTED, "appearance_flow_start", "adapter", "conv_neck", "lighting", "intrinsics")
+        },
         "curve": curve,
         "inference_ms_per_frame": _inference_ms(predict, frame),
         "depth_map": _depth_maps(predict, frame).tolist(),
@@ -685,7 +690,7 @@ def run(
         "minutes": (time.perf_counter() - start) / 60,
         "steps": preset.steps,
         "warmup_steps": warmup_steps(preset),
-        "adapted": ADAPTED,
+        "adapted": {**ADAPTED, "appearance_flow_start": appearance_flow_start(preset)},
         "seeds": list(seeds),
         "foundation": {
             "config": foundation.config.to_dict(),

@@ -89,6 +89,7 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
         "endodac",
         "endodac_no_lighting",
         "endodac_given_intrinsics",
+        "endodac_appearance_from_start",
         "endodac_paper",
     ]
     for row in result["rows"]:
@@ -107,6 +108,10 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
         and rows["endodac_paper"]["runs"][0]["options"]["decoder_init"] == "random"
     )
     assert [p["step"] for p in run["curve"]["val"]][-1] == 3 and len(run["curve"]["motion"]) == 3
+    # the appearance flow starts at half the budget (step 1 of 3); endodac_paper's from the first step
+    assert run["options"]["appearance_flow_start"] == 1
+    assert rows["endodac_paper"]["runs"][0]["options"]["appearance_flow_start"] == 0
+    assert run["curve"]["refined_change"][0] == 0.0 and run["curve"]["refined_change"][1] > 0
     # The constant is the same under both protocols up to the constant each one picks (median vs harmonic mean).
     assert rows["constant"]["aligned"]["abs_rel"] != rows["constant"]["median_scaled"]["abs_rel"]
     markdown = (out / "paper_tables.md").read_text()
