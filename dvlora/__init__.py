@@ -23,7 +23,7 @@ from .convneck import (
 from .files import check_safetensors_file
 from .hotswap import hotswap_adapter
 from .layer import DVLoraLayer, DVLoraTunerLayer, Linear
-from .model import DVLoraModel
+from .model import DVLoraModel, check_adapter_name
 from .phase import PhaseScheduler, check_optimizer, get_phase, set_phase
 from .registry import register_peft_method
 
@@ -63,4 +63,5 @@ __all__ = [
     "require_vit_backbone",
     "save_as_lora",
     "set_phase",
+    "check_adapter_name",
 ]

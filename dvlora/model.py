@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -32,6 +33,21 @@ from .defaults import list_names, resolve_for_model, with_neck_layers
 from .layer import DVLoraLayer, DVLoraTunerLayer, Linear
 
 _SHOW = 12  # how many names an error message lists before it summarises
+
+
+#: What an adapter name may hold: it becomes a key of torch's ``ModuleDict`` / ``ParameterDict`` (no ".") and, for
+#: every adapter but "default", the name of a sub-folder written by ``save_pretrained`` (no "/", no "..").
+ADAPTER_NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def check_adapter_name(name: object) -> str:
+    """``name`` if it can name an adapter, else a ``ValueError`` that says which characters it may hold."""
+    if not isinstance(name, str) or not ADAPTER_NAME_PATTERN.fullmatch(name):
+        raise ValueError(
+            f"adapter name {name!r} is not allowed: an adapter name holds only letters, digits, '_' and '-' "
+            "(it keys the adapter's tensors and names its folder in save_pretrained), e.g. 'endoscope_b'"
+        )
+    return name
 
 
 def _shown_targets(targets: object) -> str:
@@ -123,6 +139,7 @@ class DVLoraModel(BaseTuner):
         Overridden rather than done in an injection hook because PEFT runs its hooks only once, in
         ``BaseTuner.__init__``, while ``add_adapter`` / ``load_adapter`` call ``inject_adapter`` directly.
         """
+        check_adapter_name(adapter_name)
         # The caller's object stays `peft_config[adapter_name]` (PEFT's contract); nothing that fits only this model
         # is written into it, so it can configure other models too (see dvlora/defaults.py).
         config: DVLoraConfig = self.peft_config[adapter_name]

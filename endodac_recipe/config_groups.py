@@ -162,6 +162,11 @@ class ModelOptions(_Group):
     pose_scale: float = _option(
         1e-3, "Factor on the pose decoder's output (EndoDAC 1e-3, monodepth2 1e-2).", positive=True
     )
+    principal_point: Literal["unbounded", "bounded"] = _option(
+        "unbounded",
+        "Learned principal point: unbounded (o + 0.5) x size as EndoDAC, or bounded sigmoid(4 o) x size, inside "
+        "the image (the same near the centre).",
+    )
 
     def check(self) -> None:
         for name in ("vit_height", "vit_width"):

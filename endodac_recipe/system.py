@@ -374,6 +374,7 @@ def build_system(
             encoder_weights=encoder_weights,
             input_order=config.model.pose_input_order,
             pose_scale=config.model.pose_scale,
+            principal_point=config.model.principal_point,
         )
         position = OpticalFlowNet(encoder_weights=encoder_weights) if config.model.lighting else None
         transform = AppearanceFlowNet(encoder_weights=encoder_weights) if config.model.lighting else None

@@ -40,7 +40,7 @@ def _probe(module: str, *args: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("command", ["train", "evaluate", "export", "infer"])
+@pytest.mark.parametrize("command", ["train", "evaluate", "export", "infer", "prepare"])
 def test_help_imports_no_heavy_library(command: str) -> None:
     result = _probe(f"endodac_recipe.{command}", "--help")
     assert result["code"] == 0
@@ -51,3 +51,28 @@ def test_train_argument_error_imports_no_heavy_library() -> None:
     result = _probe("endodac_recipe.train", "--height", "100")
     assert result["code"] == 2 and "multiple of 32" in result["stderr"]
     assert result["heavy"] == []
+
+
+@pytest.mark.parametrize("sub", ["synthetic", "scared", "foundation"])
+def test_prepare_subcommand_help_imports_no_heavy_library(sub: str) -> None:
+    result = _probe("endodac_recipe.prepare", sub, "--help")
+    assert result["code"] == 0
+    assert result["heavy"] == [], f"prepare {sub} --help imported {result['heavy']}"
+
+
+def test_the_lazy_names_of_the_data_packages_are_their_modules_public_names() -> None:
+    import importlib
+
+    import endodac_recipe.data as data
+    import endodac_recipe.data.synthetic as synthetic
+
+    for name, module in synthetic._LAZY.items():
+        assert name in importlib.import_module(f"endodac_recipe.data.synthetic.{module}").__all__
+    for module in {m for m in synthetic._LAZY.values()}:
+        public = importlib.import_module(f"endodac_recipe.data.synthetic.{module}").__all__
+        assert set(public) <= set(synthetic._LAZY), f"synthetic.{module} exports names the package does not"
+    assert set(data.__all__) == set(data._EXPORTS)
+    for name, module in data._EXPORTS.items():
+        assert getattr(importlib.import_module(f"endodac_recipe.data.{module}"), name) is getattr(data, name)
+    with pytest.raises(AttributeError, match="no attribute 'nothing_here'"):
+        data.nothing_here  # noqa: B018

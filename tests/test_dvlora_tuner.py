@@ -294,6 +294,19 @@ def test_named_adapters_switch_disable_and_delete() -> None:
         model.delete_adapter("b")
 
 
+@pytest.mark.parametrize("name", ["../x", "a.b", "", "endo scope", "x/y"])
+def test_adapter_names_that_cannot_key_tensors_or_name_a_folder_are_refused(name: str) -> None:
+    config = dict(target_modules=["lin0"], **NO_NECK)
+    with pytest.raises(ValueError, match=r"only letters, digits, '_' and '-'"):
+        get_peft_model(TwoLinear(), DVLoraConfig(**config), adapter_name=name)
+    model = get_peft_model(TwoLinear(), DVLoraConfig(**config))
+    with pytest.raises(ValueError, match=r"adapter name .* is not allowed"):
+        model.add_adapter(name, DVLoraConfig(**config))
+    assert list(model.peft_config) == ["default"] and list(model.base_model.model.lin0.dvlora_A) == ["default"]
+    model.add_adapter("endoscope_B-2", DVLoraConfig(**config))  # letters, digits, '_' and '-' are fine
+    assert "endoscope_B-2" in model.base_model.model.lin0.dvlora_A
+
+
 def test_unload_restores_base_modules() -> None:
     torch.manual_seed(0)
     base = TwoLinear()

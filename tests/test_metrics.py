@@ -392,6 +392,27 @@ def test_intrinsics_summary_by_hand() -> None:
         summarise_intrinsics(np.ones((3, 3)))
 
 
+def test_implausible_learned_intrinsics_are_named_in_the_report() -> None:
+    from endodac_recipe.metrics import implausible_intrinsics
+
+    assert implausible_intrinsics([0.82, 1.02, 0.5, 0.5]) == []  # SCARED's K
+    assert implausible_intrinsics([0.13, 1.87, 0.001, 0.999]) == []  # the bounds are inside
+    problems = implausible_intrinsics([0.82, 2.5, -0.43, 0.5])
+    assert len(problems) == 2
+    assert "cx = -0.430 W lies outside the image" in problems[0] and "--principal-point bounded" in problems[0]
+    assert "fy = 2.500 H is outside what an endoscope has" in problems[1]
+    assert len(implausible_intrinsics([0.1, 1.0, 0.5, 1.2])) == 2  # fx too short, cy below the image
+    summary = summarise_intrinsics(np.array([[0.8, 1.0, -0.4, 0.5], [0.8, 1.0, -0.46, 0.5]]))
+    assert summary.to_dict()["implausible"] == summary.implausible and len(summary.implausible) == 1
+    md = format_markdown(EvaluationResults(intrinsics=summary))
+    assert "- **Implausible:** the learned cx = -0.430 W lies outside the image" in md
+    assert "Implausible" not in format_markdown(
+        EvaluationResults(intrinsics=summarise_intrinsics(np.ones((2, 4)) * 0.5))
+    )
+    with pytest.raises(ValueError, match="four normalised values"):
+        implausible_intrinsics([0.5, 0.5])
+
+
 def test_normalise_intrinsics() -> None:
     k = np.eye(4)
     k[0, 0], k[1, 1], k[0, 2], k[1, 2] = 262.4, 261.12, 160.0, 128.0  # SCARED at 320 x 256

@@ -225,3 +225,28 @@ def test_pose_scale_multiplies_the_motion(net: PoseIntrinsicsNet) -> None:
         PoseIntrinsicsNet(pose_scale=0.0)
     with pytest.raises(ValueError, match="input_order"):
         PoseIntrinsicsNet(input_order="backwards")
+
+
+def test_the_bounded_principal_point_stays_in_the_image_and_agrees_near_the_centre() -> None:
+    torch.manual_seed(0)
+    unbounded, bounded = IntrinsicsDecoder(8), IntrinsicsDecoder(8, principal_point="bounded")
+    bounded.load_state_dict(unbounded.state_dict())
+    feature = torch.ones(3, 8, 2, 3)  # pooled: ones, so the offset is the sum of each row of the weights
+    size = torch.tensor([40.0, 30.0])
+    for offset, close in (((1e-3, -2e-3), True), ((-0.9, 0.8), False)):
+        with torch.no_grad():
+            for head in (unbounded, bounded):
+                head.offset.weight.copy_(torch.tensor(offset).view(2, 1, 1, 1).expand(2, 8, 1, 1) / 8)
+        o = torch.tensor(offset).expand(3, 2)
+        a, b = unbounded(feature, 30, 40), bounded(feature, 30, 40)
+        principal_a, principal_b = a[:, [0, 1], [2, 2]], b[:, [0, 1], [2, 2]]
+        torch.testing.assert_close(principal_a, (o + 0.5) * size)  # EndoDAC's head
+        torch.testing.assert_close(principal_b, torch.sigmoid(4 * o) * size)
+        torch.testing.assert_close(a[:, [0, 1], [0, 1]], b[:, [0, 1], [0, 1]])  # the focal lengths are the same
+        assert ((principal_b > 0) & (principal_b < size)).all()  # always inside the image
+        if close:  # the same value and slope at the centre: they differ by O(offset^3)
+            torch.testing.assert_close(principal_a, principal_b, atol=1e-6, rtol=0)
+        else:  # cx = -0.4 W, cy = 1.3 H for the reference's head
+            assert ((principal_a < 0) | (principal_a > size)).all()
+    with pytest.raises(ValueError, match="principal_point must be 'unbounded' or 'bounded'"):
+        IntrinsicsDecoder(8, principal_point="free")

@@ -548,7 +548,8 @@ def test_decoders_start_from_the_weights_files_head_and_a_resume_keeps_them(data
     torch.save(depth_anything_state_dict(build_depth_net("vits", "v1", vit_size=(56, 84))), weights)
     run = RunFiles(tmp_path / "run")
     options = dict(weights=str(weights), lighting=False, decoder_init="depth-anything")
-    config = tiny_config(data, run.root, max_steps=1, pose_input_order="temporal", pose_scale=0.01, **options)
+    pose_options = dict(pose_input_order="temporal", pose_scale=0.01, principal_point="bounded")
+    config = tiny_config(data, run.root, max_steps=1, **pose_options, **options)
     result = train(config, quiet=True)
     calibration = json.loads(run.decoder_calibration.read_text())
     assert len(calibration["medians"]) == len(calibration["spreads"]) == 4 and calibration["frames"] > 1
@@ -562,4 +563,20 @@ def test_decoders_start_from_the_weights_files_head_and_a_resume_keeps_them(data
     resumed = train(config.with_options(resume=True, max_steps=2), quiet=True)
     assert resumed.steps == 2 and run.decoder_calibration.read_bytes() == before
     trained, _ = RunFiles(run.root).load()
-    assert trained.system.pose.input_order == "temporal" and trained.system.pose.pose_scale == 0.01
+    pose = trained.system.pose
+    assert (pose.input_order, pose.pose_scale, pose.principal_point) == ("temporal", 0.01, "bounded")
+    # ... and with its export: the loaded Pose-Intrinsics net is the trained one, options included
+    from endodac_recipe.exports.reader import load_model
+    from endodac_recipe.exports.writer import export_run
+
+    loaded = load_model(export_run(run.root, tmp_path / "export"))
+    assert (loaded.pose.input_order, loaded.pose.pose_scale, loaded.pose.principal_point) == (
+        "temporal",
+        0.01,
+        "bounded",
+    )
+    frames = torch.rand(2, 2, 3, 64, 96)
+    pose.eval()
+    expected, got = pose(frames[0], frames[1], False), loaded.pose(frames[0], frames[1], False)
+    torch.testing.assert_close(got.T, expected.T)
+    torch.testing.assert_close(got.K, expected.K)

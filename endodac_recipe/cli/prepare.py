@@ -21,13 +21,11 @@ import typing
 from collections.abc import Sequence
 
 from endodac_recipe.data.errors import DataError
-from endodac_recipe.data.scared_raw import prepare_scared
 from endodac_recipe.data.synthetic import (
     DEFAULT_SCENES,
     SCENE_STYLES,
     SYNTHETIC_DOMAINS,
     SyntheticConfig,
-    generate_synthetic_dataset,
     synthetic_domain,
 )
 
@@ -149,6 +147,8 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
                 seed=args.seed,
                 **{k: v for k, v in options.items() if v is not None},
             )
+            from endodac_recipe.data.synthetic import generate_synthetic_dataset  # torch: not needed for --help
+
             report = generate_synthetic_dataset(args.output, config, overwrite=args.overwrite, progress=True)
             print(
                 f"wrote {report.frames} frames ({config.width}x{config.height}, {len(report.folders)} sequences) to "
@@ -157,6 +157,8 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
         elif args.command == "foundation":
             _build_foundation(args)
         else:
+            from endodac_recipe.data.scared_raw import prepare_scared  # torch: not needed for --help
+
             report = prepare_scared(
                 args.raw, args.output, splits_dir=args.splits, export=not args.no_export, overwrite=args.overwrite
             )

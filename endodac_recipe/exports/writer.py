@@ -146,7 +146,11 @@ def _write_adapter(trained: TrainedRun, out: Path, adapter_name: str) -> dict[st
         "kind": config.model.adapter,
         "path": f"adapters/{adapter_name}",
         "pose": f"adapters/{adapter_name}/pose_intrinsics.safetensors",
-        "pose_net": {"input_order": system.pose.input_order, "pose_scale": system.pose.pose_scale},
+        "pose_net": {
+            "input_order": system.pose.input_order,
+            "pose_scale": system.pose.pose_scale,
+            "principal_point": system.pose.principal_point,
+        },
         "intrinsics": run_intrinsics(system.pose, config),
         "input_size": [config.data.height, config.data.width],
         "min_depth": config.model.min_depth,

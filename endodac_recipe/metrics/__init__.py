@@ -39,8 +39,10 @@ from endodac_recipe.metrics.depth import (
 )
 from endodac_recipe.metrics.intrinsics import (
     INTRINSICS_NAMES,
+    PLAUSIBLE_FOCAL,
     SCARED_NORMALISED_INTRINSICS,
     IntrinsicsSummary,
+    implausible_intrinsics,
     normalise_intrinsics,
     summarise_intrinsics,
 )
@@ -58,6 +60,7 @@ __all__ = [
     "DEPTH_METRIC_NAMES",
     "DEPTH_METRIC_LABELS",
     "INTRINSICS_NAMES",
+    "PLAUSIBLE_FOCAL",
     "SCARED_NORMALISED_INTRINSICS",
     "DepthErrors",
     "DepthProtocol",
@@ -75,6 +78,7 @@ __all__ = [
     "evaluate_depth_frame",
     "evaluate_pose_sequence",
     "format_markdown",
+    "implausible_intrinsics",
     "normalise_intrinsics",
     "resize_bilinear",
     "rotation_error",

@@ -16,6 +16,37 @@ INTRINSICS_NAMES: tuple[str, ...] = ("fx", "fy", "cx", "cy")
 SCARED_NORMALISED_INTRINSICS: tuple[float, float, float, float] = SCARED_INTRINSICS
 
 
+#: Normalised focal lengths an endoscope can have: f / size = 1 / (2 tan(FOV / 2)) for fields of view from 150
+#: degrees (0.13) down to 30 degrees (1.87) along that axis.
+PLAUSIBLE_FOCAL: tuple[float, float] = (0.13, 1.87)
+
+
+def implausible_intrinsics(normalised: Sequence[float]) -> list[str]:
+    """What is physically wrong with a learned K (fx/W, fy/H, cx/W, cy/H): one sentence per problem, [] if none.
+
+    A principal point outside the image (EndoDAC's head leaves it unbounded) and focal lengths outside
+    :data:`PLAUSIBLE_FOCAL` are named, with what to do.
+    """
+    values = [float(v) for v in normalised]
+    if len(values) != 4:
+        raise ValueError(f"expected the four normalised values fx/W, fy/H, cx/W, cy/H, got {len(values)}")
+    problems = []
+    for name, axis, value in (("cx", "W", values[2]), ("cy", "H", values[3])):
+        if not 0.0 < value < 1.0:
+            problems.append(
+                f"the learned {name} = {value:.3f} {axis} lies outside the image (0 < {name} < {axis}): the head's "
+                "offset is unbounded; train with --principal-point bounded, or use --intrinsics given"
+            )
+    lo, hi = PLAUSIBLE_FOCAL
+    for name, axis, value in (("fx", "W", values[0]), ("fy", "H", values[1])):
+        if not lo <= value <= hi:
+            problems.append(
+                f"the learned {name} = {value:.3f} {axis} is outside what an endoscope has ({lo}-{hi} {axis}, fields "
+                "of view 150-30 degrees): the focal length has not been learned"
+            )
+    return problems
+
+
 def normalise_intrinsics(K: ArrayLike, width: int, height: int) -> np.ndarray:
     """Pixel intrinsics to the normalised (fx/W, fy/H, cx/W, cy/H).
 
@@ -47,8 +78,13 @@ class IntrinsicsSummary:
     percentage_error: tuple[float, float, float, float] | None  # |mean − ref| / ref · 100
     mean_abs_percentage_error: tuple[float, float, float, float] | None  # mean_i |k_i − ref| / ref · 100
 
+    @property
+    def implausible(self) -> list[str]:
+        """:func:`implausible_intrinsics` of the mean."""
+        return implausible_intrinsics(self.mean)
+
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"n_frames": self.n_frames, "parameters": {}}
+        out: dict[str, Any] = {"n_frames": self.n_frames, "parameters": {}, "implausible": self.implausible}
         for j, nm in enumerate(INTRINSICS_NAMES):
             out["parameters"][nm] = {
                 "mean": self.mean[j],

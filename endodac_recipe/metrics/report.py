@@ -115,6 +115,7 @@ def format_markdown(results: EvaluationResults) -> str:
             f"- Protocol: normalised fx/W, fy/H, cx/W, cy/H over {it.n_frames} frames; percentage error = "
             "|mean − ground truth| / ground truth · 100."
         )
+        lines += [f"- **Implausible:** {problem}." for problem in it.implausible]
         lines.append("")
     return "\n".join(lines)
 

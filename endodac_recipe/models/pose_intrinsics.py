@@ -12,7 +12,7 @@ separate decoders output the 6-DoF relative pose and the intrinsics. Architectur
   values give axis-angle and translation (the other 6 are unused, as in the reference).
 - intrinsics decoder, on the global average of the intermediate feature:
   ``(fx, fy) = (softplus(conv_f(g)) + 0.5) (W, H)``, ``(cx, cy) = (conv_c(g) + 0.5) (W, H)``,
-  both 1x1 convolutions without bias.
+  both 1x1 convolutions without bias (``principal_point="bounded"``: ``(cx, cy) = sigmoid(4 conv_c(g)) (W, H)``).
 
 The encoder loader here is shared with the lighting networks (:mod:`.lighting`).
 """
@@ -46,6 +46,7 @@ __all__ = [
     "PoseIntrinsicsNet",
     "PoseInputOrder",
     "PoseIntrinsicsOutput",
+    "PrincipalPoint",
     "RESNET18_CHANNELS",
     "build_resnet18_encoder",
     "load_resnet18_weights",
@@ -197,11 +198,25 @@ class PoseDecoder(nn.Module):
         return PoseDecoderOutput(axisangle=out[..., :3], translation=out[..., 3:], intermediate=intermediate)
 
 
-class IntrinsicsDecoder(nn.Module):
-    """Intrinsics head of EndoDAC: focal lengths and principal point from the pose feature."""
+#: How the intrinsics head maps its offset o to the principal point: ``"unbounded"`` c = (o + 0.5) size (EndoDAC
+#: ``intrinsics_decoder.py``: any value, outside the image too), ``"bounded"`` c = sigmoid(4 o) size (inside the
+#: image; the same value and slope at o = 0, so the two agree near the centre to first order).
+PrincipalPoint = Literal["unbounded", "bounded"]
 
-    def __init__(self, in_channels: int = 256) -> None:
+
+class IntrinsicsDecoder(nn.Module):
+    """Intrinsics head of EndoDAC: focal lengths and principal point from the pose feature.
+
+    Args:
+        in_channels: channels of the pose feature.
+        principal_point: :data:`PrincipalPoint`, the reference's ``"unbounded"`` by default.
+    """
+
+    def __init__(self, in_channels: int = 256, principal_point: PrincipalPoint = "unbounded") -> None:
         super().__init__()
+        if principal_point not in ("unbounded", "bounded"):
+            raise ValueError(f"principal_point must be 'unbounded' or 'bounded', got {principal_point!r}")
+        self.principal_point = principal_point
         self.focal = nn.Conv2d(in_channels, 2, 1, bias=False)
         self.offset = nn.Conv2d(in_channels, 2, 1, bias=False)
 
@@ -223,7 +238,8 @@ class IntrinsicsDecoder(nn.Module):
             pooled = feature.float().mean(dim=(2, 3), keepdim=True)
             size = pooled.new_tensor([width, height])
             focal = (F.softplus(self.focal(pooled).flatten(1)) + 0.5) * size
-            principal = (self.offset(pooled).flatten(1) + 0.5) * size
+            offset = self.offset(pooled).flatten(1)
+            principal = (torch.sigmoid(4 * offset) if self.principal_point == "bounded" else offset + 0.5) * size
             return intrinsics_matrix(focal, principal)
 
 
@@ -263,6 +279,7 @@ class PoseIntrinsicsNet(nn.Module):
         input_order: :data:`PoseInputOrder`; the reference's ``"source_target"`` by default.
         pose_scale: factor on the pose decoder's raw output (:data:`POSE_SCALE`, the reference's 0.001, by
             default; monodepth2's is 0.01). It sets how far the motion moves per optimiser step.
+        principal_point: :data:`PrincipalPoint` of the intrinsics head (the reference's ``"unbounded"`` by default).
     """
 
     def __init__(
@@ -271,6 +288,7 @@ class PoseIntrinsicsNet(nn.Module):
         *,
         input_order: PoseInputOrder = "source_target",
         pose_scale: float = POSE_SCALE,
+        principal_point: PrincipalPoint = "unbounded",
     ) -> None:
         super().__init__()
         if input_order not in ("temporal", "source_target"):
@@ -278,11 +296,15 @@ class PoseIntrinsicsNet(nn.Module):
         self.input_order = input_order
         self.encoder = build_resnet18_encoder(in_chans=6, weights=encoder_weights)
         self.pose_decoder = PoseDecoder(RESNET18_CHANNELS[-1], scale=pose_scale)
-        self.intrinsics_decoder = IntrinsicsDecoder(256)
+        self.intrinsics_decoder = IntrinsicsDecoder(256, principal_point=principal_point)
 
     @property
     def pose_scale(self) -> float:
         return self.pose_decoder.scale
+
+    @property
+    def principal_point(self) -> PrincipalPoint:
+        return self.intrinsics_decoder.principal_point
 
     def forward(
         self, source: Tensor, target: Tensor, source_after_target: bool | Tensor = True

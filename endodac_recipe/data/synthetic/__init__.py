@@ -44,11 +44,44 @@ camera k+1. Data sets are cached per config (:func:`synthetic_cache_root`).
 
 from __future__ import annotations
 
-# The package exports its modules' public names, each module's `__all__`, so they are listed once, there.
-from . import configs, dataset, domains, scene
-from .configs import *  # noqa: F403
-from .dataset import *  # noqa: F403
-from .domains import *  # noqa: F403
-from .scene import *  # noqa: F403
+import importlib
+from typing import TYPE_CHECKING, Any
 
-__all__ = configs.__all__ + dataset.__all__ + domains.__all__ + scene.__all__
+# The package exports its modules' public names, each module's `__all__`. The configs and domains (no torch) are
+# imported here; the renderer and the writer (torch) when one of their names is first used (PEP 562), so that
+# `prepare --help` runs without torch. tests/test_command_imports.py checks _LAZY against their `__all__`.
+from . import configs, domains
+from .configs import *  # noqa: F403
+from .domains import *  # noqa: F403
+
+if TYPE_CHECKING:
+    from .dataset import *  # noqa: F403
+    from .scene import *  # noqa: F403
+
+_LAZY: dict[str, str] = {
+    "MARKER": "dataset",
+    "GenerationReport": "dataset",
+    "default_synthetic_root": "dataset",
+    "ensure_synthetic_dataset": "dataset",
+    "generate_synthetic_dataset": "dataset",
+    "scene_seed": "dataset",
+    "sequence_layout": "dataset",
+    "synthetic_cache_root": "dataset",
+    "RenderedFrame": "scene",
+    "SyntheticScene": "scene",
+}
+
+__all__ = configs.__all__ + domains.__all__ + list(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
