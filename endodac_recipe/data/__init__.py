@@ -7,8 +7,9 @@ dataclasses of :mod:`.samples` (use ``collate_train`` etc. as ``DataLoader(colla
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from .lazy import lazy_exports
 
 if TYPE_CHECKING:  # for type checkers and the API docs; at run time a name is imported when first used
     from .augment import AugmentConfig, AugmentDraw, ColorJitterDraw, apply_color_jitter, draw_augmentation
@@ -202,14 +203,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

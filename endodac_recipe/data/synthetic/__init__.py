@@ -44,8 +44,9 @@ camera k+1. Data sets are cached per config (:func:`synthetic_cache_root`).
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from ..lazy import lazy_exports
 
 # The package exports its modules' public names, each module's `__all__`. The configs and domains (no torch) are
 # imported here; the renderer and the writer (torch) when one of their names is first used (PEP 562), so that
@@ -74,14 +75,4 @@ _LAZY: dict[str, str] = {
 __all__ = configs.__all__ + domains.__all__ + list(_LAZY)
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, globals())
