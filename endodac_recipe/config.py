@@ -11,6 +11,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 import yaml
 
+from endodac_recipe.atomic_files import write_text_atomic
 from endodac_recipe.config_groups import (
     GROUPS,
     OPTION_GROUPS,
@@ -81,7 +82,7 @@ class TrainConfig:
     def save_yaml(self, path: Path | str) -> None:
         """Write the options flat, by their flag names in group order: a user edits the file or adds a key
         (``max_steps: 3``) the way flags name options, and ``--config`` reads it back."""
-        Path(path).write_text(yaml.safe_dump(self.flat(), sort_keys=False))
+        write_text_atomic(path, yaml.safe_dump(self.flat(), sort_keys=False))
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> "TrainConfig":

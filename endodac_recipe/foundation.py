@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint, save_safetensors
+from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint, save_safetensors, write_text_atomic
 from endodac_recipe.data import SyntheticConfig, ensure_synthetic_dataset
 from endodac_recipe.data.scared import ScaredDepthEvalDataset, ScaredPosePairDataset, write_split_file
 from endodac_recipe.data.synthetic import sequence_layout
@@ -384,7 +384,7 @@ def build_foundation(
         **source_metrics(summaries),
         "seconds": time.perf_counter() - start,
     }
-    (root / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")  # written last: marks it finished
+    write_text_atomic(root / MANIFEST_NAME, json.dumps(manifest, indent=2) + "\n")  # written last: marks it finished
     result = read_foundation(root)
     assert result is not None
     return result

@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 import dvlora
-from endodac_recipe.atomic_files import remove_stale_temporaries, save_checkpoint, save_safetensors
+from endodac_recipe.atomic_files import remove_stale_temporaries, save_checkpoint, save_safetensors, write_text_atomic
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data import collate_train
 from endodac_recipe.data.samples import TrainBatch
@@ -182,7 +182,7 @@ def prepare_run(
             # A random base cannot be rebuilt from a file name: keep it, so export / evaluate find it.
             save_safetensors(run.base_weights, base.state_dict(), metadata={"format": "endodac-depthnet"})
         if calibration is not None:
-            run.decoder_calibration.write_text(json.dumps(calibration.to_dict(), indent=2) + "\n")
+            write_text_atomic(run.decoder_calibration, json.dumps(calibration.to_dict(), indent=2) + "\n")
     return base, state
 
 
@@ -429,7 +429,7 @@ class Trainer:
             summary["depth_net_init"] = self.config.model.weights or "random"
             if not self.config.model.weights:
                 summary["note"] = RANDOM_WEIGHTS_NOTE
-            self.run.summary.write_text(json.dumps(summary, indent=2))
+            write_text_atomic(self.run.summary, json.dumps(summary, indent=2))
         return result
 
     def _finite(self, output: StageOutput, stage: str) -> float:

@@ -324,3 +324,48 @@ def test_loader_errors_name_the_fix(tmp_path: Path) -> None:
         load_depth_anything(tmp_path / "absent.pth", version="v1")
     with pytest.raises(TypeError, match="infers"):
         load_depth_anything(tmp_path / "w.pth", version="v1", encoder="vitb")
+
+
+def test_a_write_without_room_names_the_file_and_keeps_the_old_one(tmp_path, monkeypatch) -> None:
+    import errno
+
+    from endodac_recipe import atomic_files
+    from endodac_recipe.atomic_files import WriteFailedError, save_checkpoint, save_safetensors, write_text_atomic
+
+    path = tmp_path / "last.pt"
+    save_checkpoint(path, {"step": 1})
+    old = path.read_bytes()
+    torch_failure = RuntimeError(
+        "[enforce fail at inline_container.cc:664] . unexpected pos 64 vs 0\n"
+        "PytorchStreamWriter failed writing file data/0: file write failed"
+    )
+    for failure, cause in (
+        (torch_failure, "PytorchStreamWriter failed"),
+        (OSError(errno.ENOSPC, "No space left on device"), "No space left on device"),
+    ):
+
+        def fail(*args, failure=failure, **kwargs):
+            raise failure
+
+        monkeypatch.setattr(torch, "save", fail)
+        with pytest.raises(WriteFailedError, match=f"could not write {path}: .*{cause}") as caught:
+            save_checkpoint(path, {"step": 2})
+        assert caught.value.path == path and isinstance(caught.value, OSError)
+        assert path.read_bytes() == old and not list(tmp_path.glob(".*.tmp"))
+    monkeypatch.undo()
+
+    # safetensors reports the Rust io error in its message: the same error
+    def rust_failure(*args, **kwargs):
+        raise safetensors.SafetensorError(
+            'Error while serializing: IoError(Os { code: 27, kind: FileTooLarge, message: "File too large" })'
+        )
+
+    monkeypatch.setattr(safetensors.torch, "save_file", rust_failure)
+    with pytest.raises(WriteFailedError, match="could not write .*a.safetensors: .*File too large"):
+        save_safetensors(tmp_path / "a.safetensors", {"x": torch.zeros(2)})
+    assert not (tmp_path / "a.safetensors").exists()
+    # other failures are not disguised as a full disk
+    monkeypatch.setattr(atomic_files.Path, "write_text", lambda *a, **k: (_ for _ in ()).throw(TypeError("bad")))
+    with pytest.raises(TypeError, match="bad"):
+        write_text_atomic(tmp_path / "a.json", "{}")
+    assert not (tmp_path / "a.json").exists() and not list(tmp_path.glob(".*.tmp"))

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -166,6 +169,31 @@ def _common_flags(data: Path) -> list[str]:
         "--seed",
         "7",
     ]
+
+
+@contextlib.contextmanager
+def file_size_limit(limit: int) -> Iterator[None]:
+    """A soft RLIMIT_FSIZE for this process (Python ignores SIGXFSZ, so a larger write fails with EFBIG)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+
+
+def test_a_checkpoint_that_does_not_fit_ends_training_with_one_line_and_no_file(data: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    flags = [*_common_flags(data), "--max-steps", "1", "--lighting", "off", "--output-dir", str(run)]
+    with file_size_limit(1 << 20):  # 1 MiB: config.yaml fits, the ~100 MB checkpoint does not
+        result = _cli(*flags, cwd=tmp_path)
+    assert result.returncode == 1
+    line = no_traceback_one_line(result.stderr)
+    # the first file over the limit is the random base's weights, base/depth_net.safetensors
+    assert line.startswith(f"error: could not write {run / 'base' / 'depth_net.safetensors'}: "), line
+    assert "File too large" in line and "Free disk space" in line
+    assert not RunFiles(run).checkpoint.exists()
+    assert not (run / "base" / "depth_net.safetensors").exists() and not list(run.rglob(".*.tmp"))
 
 
 @pytest.mark.slow  # over 20 s on 2 cores (the default suite's budget is 10 min)

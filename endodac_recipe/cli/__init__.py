@@ -8,11 +8,14 @@ PEFT, transformers) is imported until a subcommand runs, so ``--help`` answers a
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import shlex
 import sys
-from collections.abc import Sequence
-from typing import Optional
+from collections.abc import Callable, Sequence
+from typing import Any, Optional
+
+from endodac_recipe.atomic_files import storage_failure_message
 
 #: The subcommands, in the order a run goes through them, with the line ``endodac --help`` shows.
 COMMANDS: dict[str, str] = {
@@ -22,6 +25,24 @@ COMMANDS: dict[str, str] = {
     "export": "PEFT adapter, heads and model card of a run; --merge, --onnx",
     "infer": "depth for an image, a folder of frames or a video",
 }
+
+
+def storage_failures_end_cleanly(main: Callable[..., int]) -> Callable[..., int]:
+    """A subcommand's ``main`` that ends a write failed for lack of room (full disk, quota, file-size limit) with
+    one line naming the file and the cause and exit status 1, instead of a traceback."""
+
+    @functools.wraps(main)
+    def wrapper(*args: Any, **kwargs: Any) -> int:
+        try:
+            return main(*args, **kwargs)
+        except Exception as error:
+            message = storage_failure_message(error)
+            if message is None:
+                raise
+            print(f"error: {message}", file=sys.stderr)
+            return 1
+
+    return wrapper
 
 
 def command_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:

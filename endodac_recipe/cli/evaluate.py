@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from endodac_recipe.cli import command_parser
+from endodac_recipe.cli import command_parser, storage_failures_end_cleanly
 from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS
 
 #: How the command is called when run as a module (``endodac evaluate`` passes its own name).
@@ -49,6 +49,7 @@ def _started_from_random_weights(model: Path) -> bool:
     return not Run(model).read_config().model.weights
 
 
+@storage_failures_end_cleanly
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from endodac_recipe.config import RANDOM_WEIGHTS_NOTE

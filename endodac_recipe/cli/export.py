@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from endodac_recipe.cli import command_line, command_parser
+from endodac_recipe.cli import command_line, command_parser, storage_failures_end_cleanly
 
 #: How the command is called when run as a module (``endodac export`` passes its own name).
 PROG = "python -m endodac_recipe.export"
@@ -50,6 +50,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     return parser
 
 
+@storage_failures_end_cleanly
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from endodac_recipe.deploy import MissingExtraError

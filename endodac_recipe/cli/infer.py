@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from endodac_recipe.cli import command_parser
+from endodac_recipe.cli import command_parser, storage_failures_end_cleanly
 
 #: How the command is called when run as a module (``endodac infer`` passes its own name).
 PROG = "python -m endodac_recipe.infer"
@@ -46,6 +46,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     return parser
 
 
+@storage_failures_end_cleanly
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
     from endodac_recipe.deploy import MissingExtraError, load_onnx_model

@@ -20,6 +20,7 @@ import sys
 import typing
 from collections.abc import Sequence
 
+from endodac_recipe.cli import storage_failures_end_cleanly
 from endodac_recipe.data.errors import DataError
 from endodac_recipe.data.synthetic import (
     DEFAULT_SCENES,
@@ -125,6 +126,7 @@ def _add_foundation_parser(sub: argparse._SubParsersAction) -> None:
         )
 
 
+@storage_failures_end_cleanly
 def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
     """Run the command; returns the exit status (2 for bad input, with the reason on stderr)."""
     args = build_parser(prog).parse_args(argv)

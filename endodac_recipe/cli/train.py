@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import Optional, Sequence
 
-from endodac_recipe.cli import command_line, command_parser
+from endodac_recipe.cli import command_line, command_parser, storage_failures_end_cleanly
 from endodac_recipe.config import (
     PRESET_SUMMARIES,
     PRESETS,
@@ -123,7 +123,11 @@ def _export_after_training(
     for stale in run_folder.root.glob(".export-*"):
         shutil.rmtree(stale, ignore_errors=True)
     staging = Path(tempfile.mkdtemp(prefix=".export-", dir=run_folder.root))
-    export_run(trained, staging, merge=False, evaluation=evaluation, command=command)
+    try:
+        export_run(trained, staging, merge=False, evaluation=evaluation, command=command)
+    except BaseException:  # a failed export (a full disk) leaves no half folder behind, and the old export stays
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     if run_folder.export.exists():
         shutil.rmtree(run_folder.export)
     staging.rename(run_folder.export)
@@ -132,6 +136,7 @@ def _export_after_training(
     print_sizes(written["export"])
 
 
+@storage_failures_end_cleanly
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     parser = build_parser(prog)
     args = parser.parse_args(argv)

@@ -12,7 +12,7 @@ import peft
 from torch import nn
 
 import dvlora
-from endodac_recipe.atomic_files import save_safetensors
+from endodac_recipe.atomic_files import save_safetensors, write_text_atomic
 from endodac_recipe.config import TrainConfig
 from endodac_recipe.exports.layout import (
     EXPORT_FORMAT,
@@ -85,8 +85,8 @@ def export_run(
         from endodac_recipe.deploy import export_adapter_onnx
 
         info["onnx"][adapter_name] = export_adapter_onnx(merged, out, adapter_name, config, trained.run.root)
-    (out / EXPORT_JSON).write_text(json.dumps(info, indent=2))
-    (out / "README.md").write_text(model_card(info, config, evaluation, command))
+    write_text_atomic(out / EXPORT_JSON, json.dumps(info, indent=2))
+    write_text_atomic(out / "README.md", model_card(info, config, evaluation, command))
     return out
 
 

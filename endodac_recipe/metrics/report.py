@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
+from endodac_recipe.atomic_files import write_text_atomic
 from endodac_recipe.metrics.depth import DEPTH_METRIC_LABELS, DepthSummary
 from endodac_recipe.metrics.intrinsics import INTRINSICS_NAMES, IntrinsicsSummary
 from endodac_recipe.metrics.pose import PoseSequenceResult
@@ -125,5 +126,5 @@ def write_report(path_json: str | Path, path_md: str | Path, results: Evaluation
     pj, pm = Path(path_json), Path(path_md)
     pj.parent.mkdir(parents=True, exist_ok=True)
     pm.parent.mkdir(parents=True, exist_ok=True)
-    pj.write_text(json.dumps(results.to_dict(), indent=2, allow_nan=True) + "\n", encoding="utf-8")
-    pm.write_text(format_markdown(results), encoding="utf-8")
+    write_text_atomic(pj, json.dumps(results.to_dict(), indent=2, allow_nan=True) + "\n")
+    write_text_atomic(pm, format_markdown(results))
