@@ -143,3 +143,25 @@ def test_prepare_scared_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert prepare_main(["scared", "--raw", str(tmp_path / "raw2"), "--output", str(tmp_path / "out2")]) == 2
     err = capsys.readouterr().err
     assert "rgb.mp4" in err and "cannot decode" in err
+
+
+def test_a_data_set_that_does_not_fit_ends_with_one_line_and_is_not_marked_complete(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import resource
+
+    from endodac_recipe.data.synthetic.dataset import MARKER
+
+    out = tmp_path / "synthetic"
+    args = ["synthetic", "--output", str(out), "--frames", "30", "--width", "64", "--height", "48"]
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (2048, hard))  # a 64x48 noisy frame is a larger PNG
+    try:
+        code = prepare_main(args)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err
+    line = [line for line in err.splitlines() if line.strip()][-1]
+    assert line.startswith("error: ") and "File too large" in line and "Free disk space" in line, line
+    assert not (out / MARKER).exists()  # what was written is not taken for a finished data set
