@@ -73,15 +73,19 @@ ROWS: dict[str, dict[str, Any]] = {
     "endodac": {},
     "endodac_no_lighting": dict(lighting=False),
     "endodac_given_intrinsics": dict(intrinsics="given"),
-    # diagnostic: the project's starts but the appearance flow from the first step (as the reference trains it)
-    "endodac_appearance_from_start": dict(appearance_flow_start=0),
+    # diagnostics of the lighting modules: the project's starts but the reference's appearance-flow heads (random
+    # at step 0, as EndoDAC's); and zero heads held at zero for the first half of the budget
+    "endodac_af_default_init": dict(appearance_flow_init="default"),
+    "endodac_af_held_half": dict(appearance_flow_start="half"),
     "endodac_paper": dict(
-        decoder_init="random", pose_input_order="source_target", pose_scale=1e-3, appearance_flow_start=0
+        decoder_init="random", pose_input_order="source_target", pose_scale=1e-3, appearance_flow_init="default"
     ),
 }
 #: What the project changes from the reference for every row but ``endodac_paper`` (measured in
 #: benchmarks/README.md, "Why the adapted rows did not learn"; listed in docs/fidelity.md).
-ADAPTED: dict[str, Any] = dict(decoder_init="depth-anything", pose_input_order="temporal", pose_scale=1e-2)
+ADAPTED: dict[str, Any] = dict(
+    decoder_init="depth-anything", pose_input_order="temporal", pose_scale=1e-2, appearance_flow_init="zero"
+)
 STEP0 = ("endodac_step0", "endodac_paper_step0")
 VARIANTS = ("constant", "zero_shot", *STEP0, *ROWS)
 TRAINED = (*STEP0, *ROWS)
@@ -94,10 +98,8 @@ PROTOCOLS = ("median_scaled", "aligned")
 INTRINSICS = ("fx", "fy", "cx", "cy")
 #: EndoDAC's DV-LoRA warm-up: 5000 optimiser steps (paper §3.1), capped here by a row's budget.
 PAPER_WARMUP_STEPS = 5000
-#: The project's start of the appearance flow (every row but ``endodac_paper``, whose appearance flow trains from
-#: the first step as in the reference): after this share of the budget, so that the optical flow has learned to
-#: register the frames before the appearance flow may change the target (benchmarks/README.md, "the lighting
-#: modules' collapse").
+#: Where a row's ``appearance_flow_start`` is ``"half"``: the appearance flow is held at zero for this share of the
+#: budget (the ``endodac_af_held_half`` diagnostic; benchmarks/README.md, "the lighting modules").
 APPEARANCE_FLOW_START_SHARE = 0.5
 
 
@@ -186,9 +188,9 @@ def warmup_steps(preset: Preset) -> int:
     return min(PAPER_WARMUP_STEPS, preset.steps)
 
 
-def appearance_flow_start(preset: Preset) -> int:
-    """The step from which a row's appearance flow trains (the rows that do not set it)."""
-    return int(preset.steps * APPEARANCE_FLOW_START_SHARE)
+def appearance_flow_start(value: int | str, preset: Preset) -> int:
+    """A row's ``appearance_flow_start``: a step, or ``"half"`` (:data:`APPEARANCE_FLOW_START_SHARE` of the budget)."""
+    return int(preset.steps * APPEARANCE_FLOW_START_SHARE) if value == "half" else int(value)
 
 
 def row_config(
@@ -221,9 +223,10 @@ def row_config(
         evaluate=False,
         export=False,
         **ADAPTED,
-        appearance_flow_start=appearance_flow_start(preset),
     )
     values.update(ROWS[base_variant(variant)])
+    if "appearance_flow_start" in values:
+        values["appearance_flow_start"] = appearance_flow_start(values["appearance_flow_start"], preset)
     return TrainConfig.from_dict(values)
 
 
@@ -690,7 +693,7 @@ def run(
         "minutes": (time.perf_counter() - start) / 60,
         "steps": preset.steps,
         "warmup_steps": warmup_steps(preset),
-        "adapted": {**ADAPTED, "appearance_flow_start": appearance_flow_start(preset)},
+        "adapted": ADAPTED,
         "seeds": list(seeds),
         "foundation": {
             "config": foundation.config.to_dict(),

@@ -162,6 +162,11 @@ class ModelOptions(_Group):
     pose_scale: float = _option(
         1e-3, "Factor on the pose decoder's output (EndoDAC 1e-3, monodepth2 1e-2).", positive=True
     )
+    appearance_flow_init: Literal["default", "zero"] = _option(
+        "default",
+        "Appearance-flow heads: PyTorch's default init as EndoDAC (at step 0 |A| is about the inter-frame "
+        "difference) or zero (A = 0: the refined target starts as the target).",
+    )
     principal_point: Literal["unbounded", "bounded"] = _option(
         "unbounded",
         "Learned principal point: unbounded (o + 0.5) x size as EndoDAC, or bounded sigmoid(4 o) x size, inside "

@@ -377,7 +377,11 @@ def build_system(
             principal_point=config.model.principal_point,
         )
         position = OpticalFlowNet(encoder_weights=encoder_weights) if config.model.lighting else None
-        transform = AppearanceFlowNet(encoder_weights=encoder_weights) if config.model.lighting else None
+        transform = (
+            AppearanceFlowNet(encoder_weights=encoder_weights, head_init=config.model.appearance_flow_init)
+            if config.model.lighting
+            else None
+        )
     return EndoDACSystem(
         depth,
         pose,

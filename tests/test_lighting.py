@@ -150,3 +150,17 @@ def test_gradients_reach_the_right_network(nets) -> None:
     main_loss(reprojection, [terms]).total.backward()
     assert transform_net.heads[0][1].weight.grad.abs().sum() > 0
     assert transform_net.encoder.conv1.weight.grad.abs().sum() > 0
+
+
+def test_zero_initialised_appearance_flow_starts_at_the_target_and_still_learns() -> None:
+    torch.manual_seed(5)
+    target, source = torch.rand(2, 3, H, W), torch.rand(2, 3, H, W)
+    default = AppearanceFlowNet()
+    assert default(source, target).appearance_flow[0].abs().mean() > 1e-3  # the reference's heads start non-zero
+    net = AppearanceFlowNet(head_init="zero")
+    flows = net(source, target).appearance_flow
+    assert len(flows) == 4 and all(a.eq(0).all() for a in flows)
+    flows[0].sum().backward()
+    assert net.heads[0][1].weight.grad.abs().sum() > 0  # the heads get gradients: A moves at the first step
+    with pytest.raises(ValueError, match="head_init must be 'default' or 'zero'"):
+        AppearanceFlowNet(head_init="small")

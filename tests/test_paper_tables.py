@@ -89,7 +89,8 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
         "endodac",
         "endodac_no_lighting",
         "endodac_given_intrinsics",
-        "endodac_appearance_from_start",
+        "endodac_af_default_init",
+        "endodac_af_held_half",
         "endodac_paper",
     ]
     for row in result["rows"]:
@@ -108,10 +109,12 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
         and rows["endodac_paper"]["runs"][0]["options"]["decoder_init"] == "random"
     )
     assert [p["step"] for p in run["curve"]["val"]][-1] == 3 and len(run["curve"]["motion"]) == 3
-    # the appearance flow starts at half the budget (step 1 of 3); endodac_paper's from the first step
-    assert run["options"]["appearance_flow_start"] == 1
-    assert rows["endodac_paper"]["runs"][0]["options"]["appearance_flow_start"] == 0
+    # zero appearance-flow heads: R = I_0 at the first step, then A moves; the reference's heads are not zero
+    assert run["options"]["appearance_flow_init"] == "zero" and run["options"]["appearance_flow_start"] == 0
     assert run["curve"]["refined_change"][0] == 0.0 and run["curve"]["refined_change"][1] > 0
+    assert rows["endodac_paper"]["runs"][0]["curve"]["refined_change"][0] > 0
+    held = rows["endodac_af_held_half"]["runs"][0]
+    assert held["options"]["appearance_flow_start"] == 1 and held["curve"]["refined_change"][:2] == [0.0, 0.0]
     # The constant is the same under both protocols up to the constant each one picks (median vs harmonic mean).
     assert rows["constant"]["aligned"]["abs_rel"] != rows["constant"]["median_scaled"]["abs_rel"]
     markdown = (out / "paper_tables.md").read_text()

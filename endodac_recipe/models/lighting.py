@@ -8,7 +8,9 @@ al.). Behaviour as ShuweiShao/AF-SfMLearner ``networks/`` and ``trainer_end_to_e
   scale giving a 2-channel flow (row, column) in full-resolution pixels, no activation, weights
   initialised from N(0, 1e-5) and bias 0 so the flow starts at ~0.
 - :class:`AppearanceFlowNet`: the same encoder type and decoder, a reflection-padded 3x3
-  convolution and tanh per scale giving a 3-channel appearance flow A in (-1, 1).
+  convolution and tanh per scale giving a 3-channel appearance flow A in (-1, 1). Its heads keep
+  PyTorch's default initialisation as the reference (``head_init="default"``: at the first step
+  mean |A| is about the mean inter-frame difference |I_f - I_0|) or start at zero (``"zero"``: A = 0).
 - :func:`compute_lighting_terms`: registration W_f^s, occlusion mask M_f and refined target
   R_f^s = clamp(I_0 + A_f^s M_f, 0, 1) for one source frame, as the losses consume them.
 
@@ -21,6 +23,7 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn as nn
@@ -36,6 +39,7 @@ from endodac_recipe.models.pose_intrinsics import (
 
 __all__ = [
     "DECODER_CHANNELS",
+    "AppearanceFlowInit",
     "AppearanceFlowNet",
     "AppearanceFlowOutput",
     "OpticalFlowNet",
@@ -74,6 +78,10 @@ def _check_pair_input(first: Tensor, second: Tensor, names: tuple[str, str]) -> 
             f"{h}x{w}; choose e.g. {max(64, round(h / 32) * 32)}x{max(64, round(w / 32) * 32)}"
         )
     return h, w
+
+
+#: How the appearance-flow heads start: PyTorch's default (EndoDAC / AF-SfMLearner) or zero (A = 0 at step 0).
+AppearanceFlowInit = Literal["default", "zero"]
 
 
 class _ConvBlock(nn.Module):
@@ -219,12 +227,23 @@ class AppearanceFlowNet(_PairUNet):
     Constructor arguments as :class:`OpticalFlowNet`.
     """
 
-    def __init__(self, encoder_weights: str | os.PathLike[str] | None = None, num_scales: int = 4) -> None:
+    def __init__(
+        self,
+        encoder_weights: str | os.PathLike[str] | None = None,
+        num_scales: int = 4,
+        head_init: AppearanceFlowInit = "default",
+    ) -> None:
         super().__init__(encoder_weights, num_scales)
+        if head_init not in ("default", "zero"):
+            raise ValueError(f"head_init must be 'default' or 'zero', got {head_init!r}")
         self.heads = nn.ModuleList(
             nn.Sequential(nn.ReflectionPad2d(1), nn.Conv2d(DECODER_CHANNELS[s], 3, kernel_size=3))
             for s in range(num_scales)
         )
+        if head_init == "zero":  # A = tanh(0) = 0: the refined target starts as the target (R = I_0)
+            for head in self.heads:
+                nn.init.zeros_(head[1].weight)
+                nn.init.zeros_(head[1].bias)
 
     def forward(self, registration: Tensor, target: Tensor) -> AppearanceFlowOutput:
         """Appearance flow from the network input [registration W_f^0, target I_0].
