@@ -167,6 +167,12 @@ class ModelOptions(_Group):
         "Appearance-flow heads: PyTorch's default init as EndoDAC (at step 0 |A| is about the inter-frame "
         "difference) or zero (A = 0: the refined target starts as the target).",
     )
+    appearance_flow_loss: Literal["full", "registration"] = _option(
+        "full",
+        "What the appearance flow learns from: every loss term as EndoDAC (it may move the target towards the "
+        "reconstruction), or only matching the registered source (the photometric term sees the refined target "
+        "detached).",
+    )
     principal_point: Literal["unbounded", "bounded"] = _option(
         "unbounded",
         "Learned principal point: unbounded (o + 0.5) x size as EndoDAC, or bounded sigmoid(4 o) x size, inside "

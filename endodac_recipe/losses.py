@@ -20,6 +20,7 @@ the training resolution.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -36,6 +37,7 @@ from endodac_recipe.loss_terms import (
 )
 
 __all__ = [
+    "AppearanceFlowLoss",
     "LightingTerms",
     "LossWeights",
     "MainLossBreakdown",
@@ -51,6 +53,10 @@ __all__ = [
     "position_loss",
     "ssim_loss",
 ]
+
+#: What the appearance-flow network learns from in :func:`main_loss`: ``"full"``, every term (EndoDAC /
+#: AF-SfMLearner), or ``"registration"``, only the constraint |R - sg(W)| and its smoothness.
+AppearanceFlowLoss = Literal["full", "registration"]
 
 _SSIM_C1 = 0.01**2
 _SSIM_C2 = 0.03**2
@@ -247,6 +253,8 @@ def main_loss(
     reprojection: ReprojectionTerms,
     lighting: Sequence[LightingTerms],
     weights: LossWeights = LossWeights(),
+    *,
+    appearance_flow_loss: AppearanceFlowLoss = "full",
 ) -> MainLossBreakdown:
     """The main loss L of EndoDAC (trains depth, pose, intrinsics and the appearance-flow network).
 
@@ -257,13 +265,17 @@ def main_loss(
     + w_ts S_b(A_f^s; I_0, sg(W_f^s), M_f)
     + w_d S(d_s / mean(d_s); color(0, s)) / 2^s``
 
-    and ``L = mean_s L_s``. The refined target R is not detached: the appearance-flow network
-    learns through it. ``lighting[i]`` belongs to ``reprojection.reprojected[i]``.
+    and ``L = mean_s L_s``. With ``appearance_flow_loss="full"`` (the reference) the refined target R is not
+    detached in the first term: the appearance-flow network learns through it, i.e. it may move the target
+    towards the reconstruction. With ``"registration"`` that term sees sg(R): the appearance flow learns only to
+    match the registered source (the constraint and its smoothness), and the photometric term only moves the
+    depth, pose and intrinsics. ``lighting[i]`` belongs to ``reprojection.reprojected[i]``.
 
     Args:
         reprojection: target pyramid, disparities and depth/pose reconstructions.
         lighting: one :class:`LightingTerms` per source frame.
         weights: loss weights (EndoDAC defaults).
+        appearance_flow_loss: :data:`AppearanceFlowLoss`, what the appearance flow learns from.
 
     Returns:
         :class:`MainLossBreakdown`.
@@ -279,7 +291,8 @@ def main_loss(
         for reprojected, terms in zip(reprojection.reprojected, lighting):
             mask = terms.occlusion_mask.detach()
             refined = terms.refined[s]
-            rep_f.append(masked_mean(photometric_error(reprojected[s], refined, weights.ssim_alpha), mask))
+            target_s = refined.detach() if appearance_flow_loss == "registration" else refined
+            rep_f.append(masked_mean(photometric_error(reprojected[s], target_s, weights.ssim_alpha), mask))
             constraint = (refined - terms.registration[0].detach()).abs().mean(1, keepdim=True)
             tc_f.append(masked_mean(constraint, mask))
             ts_f.append(

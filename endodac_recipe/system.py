@@ -25,6 +25,7 @@ from endodac_recipe.config import TrainConfig
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.geometry import disp_to_depth, warp_image
 from endodac_recipe.losses import (
+    AppearanceFlowLoss,
     LightingTerms,
     LossWeights,
     MainLossBreakdown,
@@ -145,6 +146,7 @@ class EndoDACSystem(nn.Module):
         max_depth: float = 150.0,
         batch_sources: bool = True,
         channels_last: bool = True,
+        appearance_flow_loss: AppearanceFlowLoss = "full",
     ) -> None:
         super().__init__()
         if (position is None) != (transform is None):
@@ -156,6 +158,8 @@ class EndoDACSystem(nn.Module):
         #: False holds the appearance flow at zero (R = I_0; the transform network gets no gradient): the
         #: trainer sets it from ``--appearance-flow-start``.
         self.appearance_flow_on = True
+        #: What the appearance flow learns from (:data:`~endodac_recipe.losses.AppearanceFlowLoss`).
+        self.appearance_flow_loss: AppearanceFlowLoss = appearance_flow_loss
         self.learn_intrinsics = learn_intrinsics
         self.weights = weights
         self.min_depth = min_depth
@@ -244,7 +248,7 @@ class EndoDACSystem(nn.Module):
         refined_change = None
         if self.lighting:
             lighting = self._lighting_terms(batch, "main")
-            breakdown = main_loss(reprojection, lighting, self.weights)
+            breakdown = main_loss(reprojection, lighting, self.weights, appearance_flow_loss=self.appearance_flow_loss)
             refined_change = _refined_change(lighting, target, [batch.frame(f) for f in self._sources(batch)])
         else:
             breakdown = main_loss_without_lighting(reprojection, self.weights)
@@ -393,4 +397,5 @@ def build_system(
         max_depth=config.model.max_depth,
         batch_sources=batch_sources,
         channels_last=channels_last,
+        appearance_flow_loss=config.model.appearance_flow_loss,
     )

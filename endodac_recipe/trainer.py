@@ -36,6 +36,7 @@ from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data import collate_train
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models import DepthNet, warm_start_decoders
+from endodac_recipe.models.batching import synchronise_batch_norms
 from endodac_recipe.run import Run, TrainedRun
 from endodac_recipe.system import EndoDACSystem, StageOutput, build_base_depth_net, build_system
 from endodac_recipe.training_checkpoint import (
@@ -209,6 +210,8 @@ class Trainer:
         self.dataset = build_training_data(config, data_path or resolve_data_path(config))
         base, saved = prepare_run(config, self.run, self.accelerator, self.dataset)
         self.system = build_system(config, base)
+        if self.accelerator.num_processes > 1:  # N processes with one global batch normalise like one process
+            synchronise_batch_norms(self.system)
         self.trainable = set(ever_trainable(self.system))
         self.main_opt, self.flow_opt = build_optimizers(self.system, config, self.accelerator.device)
         self.loader = DataLoader(

@@ -182,6 +182,20 @@ def test_main_loss_gradients_skip_the_registration() -> None:
     assert all(t.grad is not None for t in leaves["appearance_flow"])
 
 
+def test_registration_only_appearance_flow_loss_keeps_the_value_and_stops_the_photometric_gradient() -> None:
+    reprojection, terms = _reprojection(0.3), _lighting(0.5, 0.7)
+    full = main_loss(reprojection, [terms, terms])
+    leaves = [t.requires_grad_() for t in terms.refined]
+    reconstructions = [t.requires_grad_() for t in reprojection.reprojected[0]]
+    only = main_loss(reprojection, [terms, terms], appearance_flow_loss="registration")
+    torch.testing.assert_close(only.total, full.total)  # the same value: only the gradient path differs
+    (only.reprojection).backward(retain_graph=True)
+    assert all(t.grad is None for t in leaves), "the photometric term must not reach the refined target"
+    assert all(t.grad is not None and t.grad.abs().sum() > 0 for t in reconstructions)  # it moves the depth
+    only.transform_constraint.backward()
+    assert all(t.grad is not None and t.grad.abs().sum() > 0 for t in leaves)  # the constraint still does
+
+
 def test_main_loss_without_lighting_by_hand() -> None:
     out = main_loss_without_lighting(_reprojection(0.3, disp_step=0.2))
     torch.testing.assert_close(out.reprojection, torch.tensor(_constant_pe(0.3, 0.5)))

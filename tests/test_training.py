@@ -335,27 +335,42 @@ def _two_processes(*command: str, cwd: Path, **env: str) -> subprocess.Completed
     )
 
 
-@pytest.mark.slow  # two processes through torchrun: 1-1.5 minutes on 2 cores
-def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path: Path) -> None:
-    flags = [*_common_flags(data), "--max-steps", "3", "--warmup-steps", "2", "--batch-size", "4", "--export", "off"]
-    single = _cli(*flags, "--output-dir", str(tmp_path / "one"), cwd=tmp_path)
-    assert single.returncode == 0, single.stderr[-3000:]
-    double = _two_processes("-m", "endodac_recipe.train", *flags, "--output-dir", str(tmp_path / "two"), cwd=tmp_path)
-    assert double.returncode == 0, double.stderr[-4000:]
-    a, b = _trained(tmp_path / "one"), _trained(tmp_path / "two")
+def _relative_differences(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Per network, the relative difference of all its trained tensors together, ||a - b|| / ||a||."""
     assert a.keys() == b.keys()
-    # Per network, the relative difference of all trained tensors together. The ResNets' BatchNorm normalises
-    # over each process's half of the batch in training mode (no SyncBatchNorm on CPUs), which changes their
-    # outputs and gradients by a few per cent; the DepthNet has no BatchNorm and differs only through the poses.
     sums: dict[str, list[float]] = {}
     for key, value in a.items():
         if value.is_floating_point():
             group = sums.setdefault(key.split(".")[0], [0.0, 0.0])
             group[0] += (value.double() - b[key].double()).square().sum().item()
             group[1] += value.double().square().sum().item()
-    relative = {name: (d / n) ** 0.5 for name, (d, n) in sums.items()}
+    return {name: (d / n) ** 0.5 for name, (d, n) in sums.items()}
+
+
+@pytest.mark.slow  # two processes through torchrun and two single-process runs: 3-4 minutes on 2 cores
+def test_two_process_accelerate_run_agrees_with_one_process(data: Path, tmp_path: Path) -> None:
+    flags = [*_common_flags(data), "--max-steps", "3", "--warmup-steps", "2", "--batch-size", "4", "--export", "off"]
+    single = _cli(*flags, "--output-dir", str(tmp_path / "one"), cwd=tmp_path)
+    assert single.returncode == 0, single.stderr[-3000:]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1 if threads > 1 else 2)
+    try:  # the same process with another thread count: what float rounding alone changes (Adam amplifies it)
+        other = _cli(*flags, "--output-dir", str(tmp_path / "threads"), cwd=tmp_path)
+    finally:
+        torch.set_num_threads(threads)
+    assert other.returncode == 0, other.stderr[-3000:]
+    double = _two_processes("-m", "endodac_recipe.train", *flags, "--output-dir", str(tmp_path / "two"), cwd=tmp_path)
+    assert double.returncode == 0, double.stderr[-4000:]
+    one = _trained(tmp_path / "one")
+    relative = _relative_differences(one, _trained(tmp_path / "two"))
+    rounding = _relative_differences(one, _trained(tmp_path / "threads"))
     assert set(relative) == {"depth", "pose", "position", "transform"}
-    assert relative["depth"] < 1e-3 and max(relative.values()) < 0.1, relative
+    # The ResNets' BatchNorm layers take their statistics over both processes' halves of the batch
+    # (SynchronisedBatchNorm2d): every network trains as in one process, within 1e-3 or within twice what another
+    # thread count gives one process (measured 2e-3 for the pose net after 3 Adam steps; per-process BatchNorm
+    # statistics gave 4e-2).
+    for name, value in relative.items():
+        assert value < max(1e-3, 2 * rounding[name]), (name, relative, rounding)
 
 
 def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_path: Path) -> None:

@@ -20,7 +20,70 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["GroupedBatchNorm", "apply_running_stats"]
+__all__ = ["GroupedBatchNorm", "SynchronisedBatchNorm2d", "apply_running_stats", "synchronise_batch_norms"]
+
+
+def _distributed() -> bool:
+    dist = torch.distributed
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def _train_batch_norm(layer: nn.BatchNorm2d, x: Tensor, running_mean: Tensor, running_var: Tensor) -> Tensor:
+    """Train-mode batch norm of ``x`` (momentum 1: the buffers receive the batch mean and unbiased variance).
+
+    A :class:`SynchronisedBatchNorm2d` in a multi-process group takes the statistics over every process's part of
+    the global batch (the sums all-reduced with autograd, so the gradients are those of the whole batch); any
+    other layer over ``x`` alone (``F.batch_norm``).
+    """
+    if not (isinstance(layer, SynchronisedBatchNorm2d) and _distributed()):
+        return F.batch_norm(x, running_mean, running_var, layer.weight, layer.bias, True, 1.0, layer.eps)
+    from torch.distributed.nn.functional import all_reduce  # autograd-aware
+
+    count = x.new_tensor([x.numel() / x.shape[1]], dtype=torch.float64)
+    sums = torch.cat([x.sum(dim=(0, 2, 3), dtype=torch.float64), (x * x).sum(dim=(0, 2, 3), dtype=torch.float64)])
+    total = all_reduce(torch.cat([sums, count]))
+    n = total[-1]
+    mean = total[: x.shape[1]] / n
+    var = (total[x.shape[1] : -1] / n - mean * mean).clamp_min(0)
+    with torch.no_grad():
+        running_mean.copy_(mean.to(running_mean.dtype))
+        running_var.copy_((var * n / (n - 1).clamp_min(1)).to(running_var.dtype))
+    shape = (1, -1, 1, 1)
+    scale = torch.rsqrt(var + layer.eps).to(x.dtype).view(shape)
+    y = (x - mean.to(x.dtype).view(shape)) * scale
+    if layer.weight is not None:
+        y = y * layer.weight.view(shape) + layer.bias.view(shape)
+    return y
+
+
+class SynchronisedBatchNorm2d(nn.BatchNorm2d):
+    """``nn.BatchNorm2d`` whose train-mode statistics cover the global batch of every process (data parallel).
+
+    ``nn.SyncBatchNorm`` does the same on GPUs only (it refuses CPU tensors); this one works on any device and
+    backend with ``torch.distributed.nn`` collectives. In one process (or in eval mode) it is ``nn.BatchNorm2d``.
+    Parameters, buffers and state-dict keys are the same, so checkpoints move freely between the two.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not (self.training and self.track_running_stats and _distributed()):
+            return super().forward(x)
+        mean, var = torch.zeros_like(self.running_mean), torch.ones_like(self.running_var)
+        y = _train_batch_norm(self, x, mean, var)
+        apply_running_stats([{self: (mean, var)}])
+        return y
+
+
+def synchronise_batch_norms(net: nn.Module) -> int:
+    """Turn every ``nn.BatchNorm2d`` of ``net`` into a :class:`SynchronisedBatchNorm2d` in place (same tensors).
+
+    Returns how many layers changed. Call it before the networks are distributed.
+    """
+    changed = 0
+    for module in net.modules():
+        if type(module) is nn.BatchNorm2d:
+            module.__class__ = SynchronisedBatchNorm2d  # same parameters and buffers, another forward
+            changed += 1
+    return changed
 
 
 class GroupedBatchNorm:
@@ -46,7 +109,7 @@ class GroupedBatchNorm:
 
         def forward(layer: nn.BatchNorm2d, x: Tensor) -> Tensor:
             if not (layer.training and layer.track_running_stats):
-                return nn.BatchNorm2d.forward(layer, x)
+                return type(layer).forward(layer, x)
             if x.shape[0] % recorder.groups:
                 raise ValueError(f"batch of {x.shape[0]} does not split into {recorder.groups} equal groups")
             outputs = []
@@ -54,7 +117,7 @@ class GroupedBatchNorm:
                 # momentum 1 on fresh buffers: they receive exactly this chunk's mean and unbiased variance
                 mean = torch.zeros_like(layer.running_mean)
                 var = torch.ones_like(layer.running_var)
-                outputs.append(F.batch_norm(chunk, mean, var, layer.weight, layer.bias, True, 1.0, layer.eps))
+                outputs.append(_train_batch_norm(layer, chunk, mean, var))
                 recorder.stats.setdefault(layer, []).append((mean, var))
             return torch.cat(outputs)
 
