@@ -73,18 +73,26 @@ ROWS: dict[str, dict[str, Any]] = {
     "endodac": {},
     "endodac_no_lighting": dict(lighting=False),
     "endodac_given_intrinsics": dict(intrinsics="given"),
-    # diagnostics of the lighting modules: the project's starts but the reference's appearance-flow heads (random
-    # at step 0, as EndoDAC's); and zero heads held at zero for the first half of the budget
-    "endodac_af_default_init": dict(appearance_flow_init="default"),
+    # diagnostics of the lighting modules: the project's starts but the appearance flow as the reference trains it
+    # (random heads, every loss term); and the project's appearance flow held at zero for half the budget
+    "endodac_af_reference": dict(appearance_flow_init="default", appearance_flow_loss="full"),
     "endodac_af_held_half": dict(appearance_flow_start="half"),
     "endodac_paper": dict(
-        decoder_init="random", pose_input_order="source_target", pose_scale=1e-3, appearance_flow_init="default"
+        decoder_init="random",
+        pose_input_order="source_target",
+        pose_scale=1e-3,
+        appearance_flow_init="default",
+        appearance_flow_loss="full",
     ),
 }
 #: What the project changes from the reference for every row but ``endodac_paper`` (measured in
 #: benchmarks/README.md, "Why the adapted rows did not learn"; listed in docs/fidelity.md).
 ADAPTED: dict[str, Any] = dict(
-    decoder_init="depth-anything", pose_input_order="temporal", pose_scale=1e-2, appearance_flow_init="zero"
+    decoder_init="depth-anything",
+    pose_input_order="temporal",
+    pose_scale=1e-2,
+    appearance_flow_init="zero",
+    appearance_flow_loss="registration",
 )
 STEP0 = ("endodac_step0", "endodac_paper_step0")
 VARIANTS = ("constant", "zero_shot", *STEP0, *ROWS)

@@ -89,7 +89,7 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
         "endodac",
         "endodac_no_lighting",
         "endodac_given_intrinsics",
-        "endodac_af_default_init",
+        "endodac_af_reference",
         "endodac_af_held_half",
         "endodac_paper",
     ]
@@ -111,6 +111,7 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
     assert [p["step"] for p in run["curve"]["val"]][-1] == 3 and len(run["curve"]["motion"]) == 3
     # zero appearance-flow heads: R = I_0 at the first step, then A moves; the reference's heads are not zero
     assert run["options"]["appearance_flow_init"] == "zero" and run["options"]["appearance_flow_start"] == 0
+    assert run["options"]["appearance_flow_loss"] == "registration"
     assert run["curve"]["refined_change"][0] == 0.0 and run["curve"]["refined_change"][1] > 0
     assert rows["endodac_paper"]["runs"][0]["curve"]["refined_change"][0] > 0
     held = rows["endodac_af_held_half"]["runs"][0]
