@@ -455,7 +455,8 @@ def markdown(result: dict[str, Any]) -> str:
         f"the budget), seeds {result['seeds']}. Target domain: {result['target']['description']}",
         "",
         f"Rows but `endodac_paper` start as {result['adapted']}; `endodac_paper` as EndoDAC's paper and code "
-        "(random decoders, [source, target] pose pairs, pose output x 0.001). `*_step0`: before the first step.",
+        "(random decoders, [source, target] pose pairs, pose output x 0.001, the appearance flow from random heads "
+        "and every loss term). `*_step0`: before the first step.",
         "",
     ]
     for protocol in PROTOCOLS:
