@@ -187,14 +187,23 @@ def depth_true_pose(
     steps: int,
     lr: float,
     every: int,
+    decoder_lr: Optional[float] = None,
 ) -> dict[str, Any]:
-    """Train DepthNet + DV-LoRA (LoRA phase) with the exact motion and K; the curve of its held-out depth."""
+    """Train DepthNet + DV-LoRA (LoRA phase) with the exact motion and K; the curve of its held-out depth.
+
+    ``decoder_lr``: another learning rate for the multi-scale decoders (PEFT's ``modules_to_save`` copies) than for
+    the adapters (``lr``); the same when None.
+    """
     torch.manual_seed(0)
     base = load_depth_anything(weights, version=version, vit_size=vit_size)
     if decoder_init == "depth-anything":
         warm_start_decoders(base, data.images[:: max(1, len(data) // 64), 0])
     model = apply_dvlora(base, dvlora.DVLoraConfig(r=4, warmup_steps=steps + 1))
-    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr)
+    trained = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
+    decoders = [p for name, p in trained if ".modules_to_save." in name]
+    others = [p for name, p in trained if ".modules_to_save." not in name]
+    groups = [{"params": others}, {"params": decoders, "lr": decoder_lr if decoder_lr is not None else lr}]
+    optimizer = torch.optim.AdamW(groups, lr=lr)
     generator = torch.Generator().manual_seed(0)
     curve, losses, start = [{"step": 0, **_depth_scores(model, held)}], [], time.perf_counter()
     for step in range(1, steps + 1):
@@ -222,7 +231,8 @@ def depth_true_pose(
         losses.append(float(loss))
         if step % every == 0 or step == steps:
             curve.append({"step": step, "loss": float(np.mean(losses[-every:])), **_depth_scores(model, held)})
-    return {"decoder_init": decoder_init, "curve": curve, "seconds": time.perf_counter() - start}
+    result = {"decoder_init": decoder_init, "curve": curve, "seconds": time.perf_counter() - start}
+    return result if decoder_lr is None else {**result, "decoder_lr": decoder_lr}
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -231,6 +241,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--every", type=int, default=50)
     parser.add_argument("--lr", type=float, default=2e-4)
+    parser.add_argument("--decoder-lr", type=float, default=None, help="depth diagnostic: the decoders' own lr")
+    parser.add_argument("--inits", nargs="+", default=["depth-anything", "random"], help="depth diagnostic starts")
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--spacing", type=int, default=1)
     parser.add_argument("--only", choices=("pose", "depth"), default=None)
@@ -254,9 +266,18 @@ def main(argv: Optional[list[str]] = None) -> int:
             print(f"pose_true_depth {order} x{scale:g}: " + json.dumps(r["curve"]), flush=True)
     if args.only in (None, "depth"):
         result["depth_true_pose"] = []
-        for init in ("depth-anything", "random"):
+        for init in args.inits:
             r = depth_true_pose(
-                data, held, foundation.weights, f.version, f.vit_size, init, args.steps, args.lr, args.every
+                data,
+                held,
+                foundation.weights,
+                f.version,
+                f.vit_size,
+                init,
+                args.steps,
+                args.lr,
+                args.every,
+                decoder_lr=args.decoder_lr,
             )
             result["depth_true_pose"].append(r)
             print(f"depth_true_pose {init}: " + json.dumps(r["curve"]), flush=True)
