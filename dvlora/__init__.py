@@ -50,6 +50,7 @@ __all__ = [
     "ViTBackbone",
     "add_neck_residuals",
     "attach_conv_necks",
+    "check_adapter_name",
     "check_lora_convertible",
     "check_optimizer",
     "check_safetensors_file",
@@ -63,5 +64,4 @@ __all__ = [
     "require_vit_backbone",
     "save_as_lora",
     "set_phase",
-    "check_adapter_name",
 ]

@@ -31,6 +31,10 @@ _STORAGE_MESSAGES = (
 )
 
 
+#: What a storage failure's message tells the user to do.
+_ADVICE = "Free disk space (or raise the file-size limit) and run the command again"
+
+
 class WriteFailedError(OSError):
     """A file could not be written for lack of room. ``path`` is the file; the message says what to do."""
 
@@ -39,8 +43,7 @@ class WriteFailedError(OSError):
         self.cause = cause
         super().__init__(
             cause.errno if isinstance(cause, OSError) and cause.errno else errno.EIO,
-            f"could not write {self.path}: {_cause(cause)}. "
-            "Free disk space (or raise the file-size limit) and run the command again; nothing half-written was kept",
+            f"could not write {self.path}: {_cause(cause)}. {_ADVICE}; nothing half-written was kept",
         )
 
     def __str__(self) -> str:
@@ -74,7 +77,7 @@ def storage_failure_message(error: BaseException) -> Optional[str]:
         return str(error)
     name = getattr(error, "filename", None)
     where = f"could not write {name}" if name else "a write failed"
-    return f"{where}: {_cause(error)}. Free disk space (or raise the file-size limit) and run the command again"
+    return f"{where}: {_cause(error)}. {_ADVICE}"
 
 
 def _atomic(path: Path, write: Any) -> Path:

@@ -198,9 +198,9 @@ class EndoDACSystem(nn.Module):
 
     def _lighting_terms(self, batch: TrainBatch, stage: Stage) -> list[LightingTerms]:
         assert self.position is not None and self.transform is not None
+        active = self.transform if self.appearance_flow_on else None  # None: the appearance flow held at zero
         position = self.position if stage == "flow" else _NoGrad(self.position)
-        transform = _NoGrad(self.transform) if stage == "flow" else self.transform
-        active = self.transform if self.appearance_flow_on else None
+        transform = _NoGrad(active) if stage == "flow" and active is not None else active
         target, target_aug = batch.frame(0), batch.frame(0, augmented=True)
         if self.batch_sources:
             sources = self._sources(batch)
@@ -217,7 +217,7 @@ class EndoDACSystem(nn.Module):
         return [
             compute_lighting_terms(
                 position,
-                transform if self.appearance_flow_on else None,
+                transform,
                 target,
                 batch.frame(f),
                 target_aug=target_aug,

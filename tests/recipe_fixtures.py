@@ -7,7 +7,9 @@ import importlib
 import importlib.util
 import io
 import os
+import resource
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -104,6 +106,17 @@ class CommandResult:
     returncode: int
     stdout: str
     stderr: str
+
+
+@contextlib.contextmanager
+def file_size_limit(limit: int) -> Iterator[None]:
+    """A soft RLIMIT_FSIZE for this process (Python ignores SIGXFSZ, so a larger write fails with EFBIG)."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
 
 
 def run_command(command: str, *args: str, cwd: Path) -> CommandResult:

@@ -148,18 +148,13 @@ def test_prepare_scared_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[
 def test_a_data_set_that_does_not_fit_ends_with_one_line_and_is_not_marked_complete(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import resource
-
     from endodac_recipe.data.synthetic.dataset import MARKER
+    from recipe_fixtures import file_size_limit
 
     out = tmp_path / "synthetic"
     args = ["synthetic", "--output", str(out), "--frames", "30", "--width", "64", "--height", "48"]
-    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (2048, hard))  # a 64x48 noisy frame is a larger PNG
-    try:
+    with file_size_limit(2048):  # a 64x48 noisy frame is a larger PNG
         code = prepare_main(args)
-    finally:
-        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
     err = capsys.readouterr().err
     assert code == 1 and "Traceback" not in err
     line = [line for line in err.splitlines() if line.strip()][-1]

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +27,7 @@ from recipe_fixtures import (
     TINY_SYNTHETIC,
     CommandResult,
     constant_floor_by_hand,
+    file_size_limit,
     no_traceback_one_line,
     run_command,
     tiny_config,
@@ -169,17 +167,6 @@ def _common_flags(data: Path) -> list[str]:
         "--seed",
         "7",
     ]
-
-
-@contextlib.contextmanager
-def file_size_limit(limit: int) -> Iterator[None]:
-    """A soft RLIMIT_FSIZE for this process (Python ignores SIGXFSZ, so a larger write fails with EFBIG)."""
-    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
-    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
-    try:
-        yield
-    finally:
-        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
 
 
 def test_a_checkpoint_that_does_not_fit_ends_training_with_one_line_and_no_file(data: Path, tmp_path: Path) -> None:
