@@ -201,6 +201,12 @@ class OptimisationOptions(_Group):
     batch_size: int = _option(8, "Global batch size (split across processes).", minimum=1)
     lr: float = _option(1e-4, "AdamW learning rate of DepthNet + Pose-Intrinsics + appearance flow.", positive=True)
     flow_lr: float = _option(1e-4, "AdamW learning rate of the optical-flow network.", positive=True)
+    decoder_lr: float = _option(
+        0.0,
+        "AdamW learning rate of the four depth decoders conv_depth_1..4, a parameter group of their own "
+        "(0: --lr, one group, as the paper). Warm-started decoders are calibrated: see docs/recipe.md.",
+        minimum=0,
+    )
     weight_decay: float = _option(0.01, "AdamW weight decay.", minimum=0)
     lr_step_epochs: int = _option(
         10, "Step decay: multiply the learning rates by --lr-gamma every N epochs.", minimum=1

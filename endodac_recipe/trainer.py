@@ -35,7 +35,7 @@ from endodac_recipe.atomic_files import remove_stale_temporaries, save_checkpoin
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
 from endodac_recipe.data import collate_train
 from endodac_recipe.data.samples import TrainBatch
-from endodac_recipe.models import DepthNet, warm_start_decoders
+from endodac_recipe.models import DECODER_MODULES, DepthNet, warm_start_decoders
 from endodac_recipe.models.batching import synchronise_batch_norms
 from endodac_recipe.run import Run, TrainedRun
 from endodac_recipe.system import EndoDACSystem, StageOutput, build_base_depth_net, build_system
@@ -102,9 +102,28 @@ def build_optimizers(system: EndoDACSystem, config: TrainConfig, device: Optiona
     fused = fused_adamw_runs_on(device if device is not None else next(system.parameters()).device)
     # fused=None, not False, where it does not run: torch then picks its default (foreach on CUDA).
     options = dict(weight_decay=config.optimisation.weight_decay, fused=fused or None)
-    main = torch.optim.AdamW(main_params, lr=config.optimisation.lr, **options)
+    groups: list[dict[str, Any]] = [{"params": main_params}]
+    if config.optimisation.decoder_lr > 0:
+        # A second group only when asked: checkpoints written without the option hold one group, and resume
+        # refuses a changed --decoder-lr (check_resumed_config), so a run's group count never changes.
+        decoder_ids = {id(p) for p in decoder_parameters(system)}
+        groups = [
+            {"params": [p for p in main_params if id(p) not in decoder_ids]},
+            {"params": [p for p in main_params if id(p) in decoder_ids], "lr": config.optimisation.decoder_lr},
+        ]
+    main = torch.optim.AdamW(groups, lr=config.optimisation.lr, **options)
     flow = torch.optim.AdamW(flow_params, lr=config.optimisation.flow_lr, **options) if flow_params else None
     return main, flow
+
+
+def decoder_parameters(system: EndoDACSystem) -> list[torch.nn.Parameter]:
+    """The trainable tensors of DepthNet's four decoders ``conv_depth_1..4`` (PEFT's trained copies, or the
+    decoders themselves in full fine-tuning), in module order."""
+    return [
+        p
+        for name, p in system.depth.named_parameters()
+        if p.requires_grad and any(part in DECODER_MODULES for part in name.split("."))
+    ]
 
 
 def fused_adamw_runs_on(device: torch.device) -> bool:

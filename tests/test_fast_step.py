@@ -24,6 +24,7 @@ from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
 from endodac_recipe.system import build_system
 from endodac_recipe.trainer import build_optimizers, fused_adamw_runs_on
+from endodac_recipe.training_checkpoint import check_resumed_config
 
 
 def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0, -1, 1)) -> TrainBatch:
@@ -176,3 +177,41 @@ def test_build_optimizers_are_fused_and_update_as_the_per_tensor_loop(tmp_path) 
             assert not all(torch.equal(p, s) for p, s in zip(params, start)), stage
             for p, q in zip(params, copies):
                 torch.testing.assert_close(p.detach(), q.detach(), rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("adapter", ["dvlora", "full"])
+def test_decoder_lr_gives_the_four_decoders_a_group_of_their_own(tmp_path, adapter: str) -> None:
+    """``--decoder-lr``: the decoders conv_depth_1..4 (PEFT's trained copies, or the modules themselves in full
+    fine-tuning) and nothing else step at their own rate; without it there is one group, as before."""
+    options = dict(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=False, adapter=adapter)
+    config = quickstart_config(**options, lr=1e-5, weight_decay=0.0, warmup_steps=10)
+    system = build_system(config)
+    assert len(build_optimizers(system, config)[0].param_groups) == 1
+    config = config.with_options(decoder_lr=1e-3)
+    main_opt, _ = build_optimizers(system, config)
+    names = {id(p): n for n, p in system.named_parameters()}
+    expected = {n for n, p in system.named_parameters() if p.requires_grad and "depth_head.conv_depth_" in n}
+    assert len(main_opt.param_groups) == 2 and expected
+    others, decoders = main_opt.param_groups
+    assert {names[id(p)] for p in decoders["params"]} == expected and decoders["lr"] == 1e-3 and others["lr"] == 1e-5
+    assert not any("conv_depth_" in names[id(p)] for p in others["params"])
+    before = {n: p.detach().clone() for n, p in system.named_parameters()}
+    system.set_stage_modes("main")
+    main_opt.zero_grad(set_to_none=True)
+    system(_batch(), "main").loss.backward()
+    main_opt.step()
+    # Adam's first step moves each element by lr * |g| / (|g| + eps): at most lr, close to it where |g| >> eps
+    # (the 2 % allow for float32 rounding of the difference on weights of order 1)
+    moved = {n: float((p.detach() - before[n]).abs().max()) for n, p in system.named_parameters()}
+    decoder_moves = [moved[n] for n in expected]
+    other_moves = [moved[names[id(p)]] for p in others["params"]]
+    assert 0.5e-3 < max(decoder_moves) <= 1.02e-3
+    assert 0 < max(other_moves) <= 1.02e-5
+
+
+def test_a_changed_decoder_lr_does_not_resume_and_an_older_checkpoint_has_none(tmp_path) -> None:
+    config = quickstart_config(output_dir=str(tmp_path), decoder_lr=1e-6)
+    with pytest.raises(ValueError, match=r"decoder_lr: 0\.0 -> 1e-06"):
+        check_resumed_config(config.with_options(decoder_lr=0.0).flat(), config, tmp_path / "checkpoint")
+    older = {k: v for k, v in config.flat().items() if k != "decoder_lr"}  # written before the option existed
+    check_resumed_config(older, config.with_options(decoder_lr=0.0), tmp_path / "checkpoint")
