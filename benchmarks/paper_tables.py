@@ -83,6 +83,7 @@ ROWS: dict[str, dict[str, Any]] = {
         pose_scale=1e-3,
         appearance_flow_init="default",
         appearance_flow_loss="full",
+        decoder_lr=0.0,
     ),
 }
 #: What the project changes from the reference for every row but ``endodac_paper`` (measured in
@@ -94,6 +95,10 @@ ADAPTED: dict[str, Any] = dict(
     appearance_flow_init="zero",
     appearance_flow_loss="registration",
 )
+#: The adapted rows' decoders train at this share of the preset's learning rate (``--decoder-lr``; chosen on the
+#: target's validation split: benchmarks/README.md, "The warm decoders' learning rate"); ``endodac_paper`` at the
+#: preset's rate, one parameter group, as the paper.
+DECODER_LR_SHARE = 0.01
 STEP0 = ("endodac_step0", "endodac_paper_step0")
 VARIANTS = ("constant", "zero_shot", *STEP0, *ROWS)
 TRAINED = (*STEP0, *ROWS)
@@ -231,6 +236,7 @@ def row_config(
         evaluate=False,
         export=False,
         **ADAPTED,
+        decoder_lr=preset.lr * DECODER_LR_SHARE,
     )
     values.update(ROWS[base_variant(variant)])
     if "appearance_flow_start" in values:
@@ -260,6 +266,7 @@ def _untrained_row(
     f = foundation.config
     net = load_depth_anything(foundation.weights, version=f.version, vit_size=f.vit_size).eval()
     summaries = zero_shot_summaries(net, target, f.height, f.width)
+    val = zero_shot_summaries(net, target, f.height, f.width, split="val")
     row: dict[str, Any] = {
         "variant": variant,
         "ate": None,
@@ -270,6 +277,7 @@ def _untrained_row(
     if variant == "zero_shot":
         row["median_scaled"] = summaries.median_scaled.errors.to_dict()
         row["aligned"] = summaries.aligned.errors.to_dict()
+        row["val"] = {"median_scaled": val.median_scaled.errors.abs_rel, "aligned": val.aligned.errors.abs_rel}
 
         def predict(x):
             return net(x, mode="zero_shot").depth.clamp(min=1e-6)
@@ -280,6 +288,7 @@ def _untrained_row(
     else:  # the constant under each protocol: median-scaled, and aligned (the GT's harmonic mean)
         row["median_scaled"] = summaries.floor.errors.to_dict()
         row["aligned"] = summaries.aligned.floor.to_dict()
+        row["val"] = {"median_scaled": val.floor.errors.abs_rel, "aligned": val.aligned.floor.abs_rel}
         row["inference_ms_per_frame"] = 0.0
         row["depth_map"] = np.ones_like(gt).tolist()
     return row
@@ -341,6 +350,11 @@ def _trained_row(
     else:
         result, curve = _train_with_curve(config, preset.steps, preset.curve_points, target)
     model = model_of_run(result.system, config, result.run_dir)
+    if curve:
+        val = {key: curve["val"][-1][key] for key in PROTOCOLS}
+    else:
+        summaries = evaluate_depth(model, "synthetic", target, split="val", quiet=True)
+        val = {key: summary.errors.abs_rel for key, summary in zip(PROTOCOLS, summaries)}
     report = evaluate_model(model, "synthetic", target, result.run_dir, label=variant, quiet=True)
     median, aligned = report.results.depth
     ate = [p.ate_mean for p in report.results.pose]
@@ -358,6 +372,7 @@ def _trained_row(
         "variant": variant,
         "median_scaled": median.errors.to_dict(),
         "aligned": aligned.errors.to_dict(),
+        "val": val,
         "ate": float(np.mean(ate)) if ate else None,
         "intrinsics_error_pct": dict(zip(INTRINSICS, k.percentage_error))
         if k and k.percentage_error and config.model.intrinsics == "learn"
@@ -369,7 +384,15 @@ def _trained_row(
         "warmup_steps": config.optimisation.warmup_steps,
         "options": {
             key: config.flat()[key]
-            for key in (*ADAPTED, "appearance_flow_start", "adapter", "conv_neck", "lighting", "intrinsics")
+            for key in (
+                *ADAPTED,
+                "decoder_lr",
+                "appearance_flow_start",
+                "adapter",
+                "conv_neck",
+                "lighting",
+                "intrinsics",
+            )
         },
         "curve": curve,
         "inference_ms_per_frame": _inference_ms(predict, frame),
@@ -391,7 +414,10 @@ def run_row(
     path = out / "rows" / f"{row_name(variant, preset, seed)}.json"
     if path.is_file():
         row = json.loads(path.read_text())
-        if all(protocol in row for protocol in PROTOCOLS):  # a row from before the two protocols is redone
+        if "val" not in row and (row.get("curve") or {}).get("val"):  # written before the validation column
+            row["val"] = {key: row["curve"]["val"][-1][key] for key in PROTOCOLS}
+        # a row from before the two protocols, or an untrained one from before the validation column, is redone
+        if all(key in row for key in (*PROTOCOLS, "val")):
             return row
     torch.manual_seed(seed)
     if variant in TRAINED:
@@ -424,6 +450,13 @@ def aggregate(variant: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
     row["intrinsics_error_pct"] = {k: float(np.mean([e[k] for e in errors])) for k in INTRINSICS} if errors else None
     learned = [r["learned_intrinsics"] for r in runs if r.get("learned_intrinsics")]
     row["learned_intrinsics"] = {k: float(np.mean([e[k] for e in learned])) for k in INTRINSICS} if learned else None
+    if all(r.get("val") for r in runs):
+        row["val"] = {}
+        for protocol in PROTOCOLS:
+            values = [r["val"][protocol] for r in runs]
+            row["val"][protocol] = float(np.mean(values))
+            if len(values) > 1:
+                row["val"][f"{protocol}_std"] = float(np.std(values, ddof=1))
     row["warmup_steps"] = runs[0].get("warmup_steps")
     row["runs"] = [{k: v for k, v in r.items() if k != "depth_map"} for r in runs]
     return row
@@ -456,22 +489,23 @@ def markdown(result: dict[str, Any]) -> str:
         "",
         f"Rows but `endodac_paper` start as {result['adapted']}; `endodac_paper` as EndoDAC's paper and code "
         "(random decoders, [source, target] pose pairs, pose output x 0.001, the appearance flow from random heads "
-        "and every loss term). `*_step0`: before the first step.",
+        "and every loss term, one learning rate for every network). `*_step0`: before the first step.",
         "",
     ]
     for protocol in PROTOCOLS:
         lines += [
             f"## Depth {PROTOCOL_NAMES[protocol]}",
             "",
-            "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | δ<1.25 | ATE | fx % | fy % | cx % | cy % "
+            "| variant | Abs Rel | Sq Rel | RMSE | RMSE log | δ<1.25 | val Abs Rel | ATE | fx % | fy % | cx % | cy % "
             "| Train. (M) | train ms/step | infer ms/frame |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for row in result["rows"]:
             k = row.get("intrinsics_error_pct") or {}
             cells = [
                 row["variant"],
                 *(_cell(row[protocol], m) for m in METRICS),
+                _cell(row.get("val") or {}, protocol),
                 _cell(row, "ate", 4),
                 *(f"{k[n]:.1f}" if n in k else "-" for n in INTRINSICS),
                 f"{row['trainable_params'] / 1e6:.2f}" if row.get("trainable_params") else "0",
@@ -480,7 +514,14 @@ def markdown(result: dict[str, Any]) -> str:
             ]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
-    lines += [result["protocol"], "", "## The paper's expectations", ""]
+    lines += [
+        result["protocol"],
+        "",
+        "val Abs Rel: the same protocol on the target's validation split, the only split any choice was made on.",
+        "",
+        "## The paper's expectations",
+        "",
+    ]
     lines += [f"- {status}: {text}" for text, status in result["expectations"]]
     return "\n".join(lines) + "\n"
 
@@ -702,7 +743,7 @@ def run(
         "minutes": (time.perf_counter() - start) / 60,
         "steps": preset.steps,
         "warmup_steps": warmup_steps(preset),
-        "adapted": ADAPTED,
+        "adapted": {**ADAPTED, "decoder_lr": preset.lr * DECODER_LR_SHARE},
         "seeds": list(seeds),
         "foundation": {
             "config": foundation.config.to_dict(),

@@ -45,13 +45,15 @@ HERE = Path(__file__).resolve().parent.parent
 
 # (label, tree: None = this one, build_system options, lighting)
 VARIANTS_HERE = [
-    ("default: batched frames, channels-last, fused AdamW", {}, True),
+    # The default layout is chosen by device and input size (endodac_recipe.system.channels_last_pays).
+    ("default: batched frames, layout by size, fused AdamW", {}, True),
     (
         "per-frame calls, NCHW, AdamW loop (the old path)",
         {"batch_sources": False, "channels_last": False, "fused": False},
         True,
     ),
     ("batched frames, NCHW", {"channels_last": False}, True),
+    ("batched frames, channels-last", {"channels_last": True}, True),
     # AdamW's per-tensor loop (torch's CPU default) in place of the fused kernel: the same update.
     ("default with the AdamW loop", {"fused": False}, True),
     ("default, lighting off", {}, False),
@@ -62,6 +64,7 @@ VARIANTS_HERE = [
 # ------------------------------------------------------------------------------------------- worker
 def _worker(spec: dict) -> None:
     """Build the system, then answer 'step' (one timed step) and 'report' on stdin / stdout."""
+    import inspect
     import resource
 
     import torch
@@ -86,6 +89,8 @@ def _worker(spec: dict) -> None:
     torch.manual_seed(0)
     options = dict(spec["options"])
     fused = options.pop("fused", None)
+    if "device" in inspect.signature(build_system).parameters:  # the layout is chosen for the device it trains on
+        options["device"] = device
     system = build_system(config, **options).to(device)
     main_opt, flow_opt = build_optimizers(system, config)
     for group in [g for opt in (main_opt, flow_opt) if opt is not None for g in opt.param_groups]:
@@ -329,7 +334,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.variants == "all"
         else VARIANTS_HERE[:1]
         if args.variants == "default"
-        else VARIANTS_HERE[:4]
+        else [v for v in VARIANTS_HERE if v[2]]
     )
     if args.only:
         chosen = [v for v in chosen if any(text in v[0] for text in args.only)]

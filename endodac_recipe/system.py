@@ -123,10 +123,11 @@ class EndoDACSystem(nn.Module):
             the batch, BatchNorm per frame) instead of once per frame; same losses up to float rounding.
         channels_last: feed the convolutional networks channels-last images and make their weights
             channels-last (``pose``, ``position`` and ``transform`` are converted in place); only with
-            ``batch_sources``. On by default: against the step before batching, 1.20x with it and 1.17x
-            without at the quickstart config, 0.96x at the paper's 256x320 where channels-last weight
-            gradients are slower (2 CPU threads, ``benchmarks/README.md``; gaps of ~3 % are inside the
-            run-to-run spread). oneDNN blocks its channels-last convolutions differently, so some
+            ``batch_sources``. :func:`build_system` chooses it by device and input size
+            (:func:`channels_last_pays`): against the step before batching, 1.20x with it and 1.17x without
+            at the quickstart config, 0.96x at the paper's 256x320 where channels-last weight gradients are
+            slower (2 CPU threads, ``benchmarks/README.md``; gaps of ~3 % are inside the run-to-run
+            spread). oneDNN blocks its channels-last convolutions differently, so some
             gradients move by up to ~1 % (norm-relative) from the NCHW path's; that is float32 rounding of
             an ill-conditioned objective, not another computation: against a float64 run of the same step,
             the NCHW float32 path is itself up to ~14 % off on the optical-flow heads (their loss is ~1e-7
@@ -360,13 +361,41 @@ def adapt_depth_net(net: DepthNet, config: TrainConfig) -> nn.Module:
     return model
 
 
+#: On a CPU, the largest input (height x width) at which the convolutional networks run channels-last. Measured with
+#: ``benchmarks/train_step.py`` on 2 cores (``benchmarks/README.md``): at 128x160 (20,480 px) channels-last is the
+#: faster layout (its forward passes gain more than its weight gradients lose); at 256x320 (81,920 px) oneDNN's
+#: channels-last weight gradients are 15-17 % slower and the whole step is slower than NCHW. The bound lies between.
+CPU_CHANNELS_LAST_MAX_PIXELS = 2 * 128 * 160
+
+
+def channels_last_pays(device: torch.device, height: int, width: int) -> bool:
+    """Whether the pose and lighting networks should run channels-last on ``device`` at ``height`` x ``width``.
+
+    On CUDA always (cuDNN's channels-last kernels are its fast path for these convolutions); on a CPU up to
+    :data:`CPU_CHANNELS_LAST_MAX_PIXELS`; elsewhere (MPS, XLA, ...) not, the layout every backend supports.
+    """
+    if device.type == "cuda":
+        return True
+    return device.type == "cpu" and height * width <= CPU_CHANNELS_LAST_MAX_PIXELS
+
+
 def build_system(
-    config: TrainConfig, base: Optional[DepthNet] = None, *, batch_sources: bool = True, channels_last: bool = True
+    config: TrainConfig,
+    base: Optional[DepthNet] = None,
+    *,
+    batch_sources: bool = True,
+    channels_last: Optional[bool] = None,
+    device: Optional[torch.device] = None,
 ) -> EndoDACSystem:
     """Every network of a run, with the run's seed (random encoders unless ``config.pose_weights``).
 
     ``batch_sources`` / ``channels_last``: see :class:`EndoDACSystem` (False, False is the per-frame path).
+    ``channels_last=None`` chooses the layout that is faster for the run's input size on ``device``, where the
+    networks will train (:func:`channels_last_pays`; default: the CPU). The networks are built on the CPU either way.
     """
+    if channels_last is None:
+        device = device if device is not None else torch.device("cpu")
+        channels_last = channels_last_pays(device, config.data.height, config.data.width)
     base = base if base is not None else build_base_depth_net(config)
     with torch.random.fork_rng():
         torch.manual_seed(config.optimisation.seed + 2)

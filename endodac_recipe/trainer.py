@@ -228,7 +228,7 @@ class Trainer:
         self.accelerator.wait_for_everyone()
         self.dataset = build_training_data(config, data_path or resolve_data_path(config))
         base, saved = prepare_run(config, self.run, self.accelerator, self.dataset)
-        self.system = build_system(config, base)
+        self.system = build_system(config, base, device=self.accelerator.device)
         if self.accelerator.num_processes > 1:  # N processes with one global batch normalise like one process
             synchronise_batch_norms(self.system)
         self.trainable = set(ever_trainable(self.system))

@@ -215,3 +215,19 @@ def test_a_changed_decoder_lr_does_not_resume_and_an_older_checkpoint_has_none(t
         check_resumed_config(config.with_options(decoder_lr=0.0).flat(), config, tmp_path / "checkpoint")
     older = {k: v for k, v in config.flat().items() if k != "decoder_lr"}  # written before the option existed
     check_resumed_config(older, config.with_options(decoder_lr=0.0), tmp_path / "checkpoint")
+
+
+def test_the_layout_is_chosen_by_device_and_input_size(tmp_path) -> None:
+    """Channels-last where it was measured faster (a CPU at the quickstart's 128x160, CUDA), NCHW on a CPU at the
+    paper's 256x320 (its channels-last weight gradients are slower there); an explicit choice wins."""
+    config = quickstart_config(output_dir=str(tmp_path), lighting=True, height=128, width=160)
+    paper_size = config.with_options(height=256, width=320)
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert build_system(config).channels_last and build_system(config, device=cpu).channels_last
+    assert not build_system(paper_size).channels_last
+    assert build_system(paper_size, device=cuda).channels_last  # decided for the device; built on the CPU
+    assert build_system(paper_size, channels_last=True).channels_last
+    assert not build_system(config, channels_last=False).channels_last
+    assert not build_system(config, device=torch.device("meta")).channels_last
+    weights = [m.weight for m in build_system(paper_size).pose.modules() if isinstance(m, nn.Conv2d)]
+    assert weights and all(w.is_contiguous() for w in weights)

@@ -97,6 +97,7 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
         for protocol in ("median_scaled", "aligned"):
             for key in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1"):
                 assert math.isfinite(row[protocol][key]), (row["variant"], protocol, key)
+            assert math.isfinite(row["val"][protocol]), (row["variant"], "val", protocol)
         if row["variant"] not in ("constant", "zero_shot"):
             assert math.isfinite(row["ate"]) and row["trainable_params"] > 0
     rows = {row["variant"]: row for row in result["rows"]}
@@ -109,6 +110,9 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
         and rows["endodac_paper"]["runs"][0]["options"]["decoder_init"] == "random"
     )
     assert [p["step"] for p in run["curve"]["val"]][-1] == 3 and len(run["curve"]["motion"]) == 3
+    # a trained row's validation column is its curve's last point; the test split is never what it shows
+    assert run["val"] == {key: run["curve"]["val"][-1][key] for key in ("median_scaled", "aligned")}
+    assert run["val"]["aligned"] != run["aligned"]["abs_rel"]
     # zero appearance-flow heads: R = I_0 at the first step, then A moves; the reference's heads are not zero
     assert run["options"]["appearance_flow_init"] == "zero" and run["options"]["appearance_flow_start"] == 0
     assert run["options"]["appearance_flow_loss"] == "registration"
