@@ -20,7 +20,7 @@ forward + backward of each network alone at the step's batch shapes, train mode.
     python benchmarks/train_step.py --variants lighting-on --only "batched frames, NCHW"  # a subset
     python benchmarks/train_step.py --device cuda --dtype bf16 --config paper
 
-Configs: quickstart (ViT-S, 128x160, batch 4), paper (ViT-B, 256x320, batch 8), tiny (ViT-S, 64x96,
+Configs: quickstart (ViT-S, 96x128, batch 4; quickstart-128x160 its earlier size), paper (ViT-B, 256x320, batch 8), tiny (ViT-S, 64x96,
 batch 2; for the test of this script).
 """
 
@@ -36,7 +36,9 @@ import time
 from pathlib import Path
 
 CONFIGS = {
-    "quickstart": dict(backbone="vits", height=128, width=160, batch_size=4),
+    "quickstart": dict(backbone="vits", height=96, width=128, batch_size=4),
+    # the quickstart's size until 2026-12-22 (the earlier rows of benchmarks/README.md)
+    "quickstart-128x160": dict(backbone="vits", height=128, width=160, batch_size=4),
     "paper": dict(backbone="vitb", height=256, width=320, batch_size=8),
     "tiny": dict(backbone="vits", height=64, width=96, batch_size=2),
 }

@@ -114,13 +114,14 @@ class TrainConfig:
 
 
 #: Where a run's options start before YAML and flags override them (``--preset``). The dataclass defaults are
-#: the paper's; the quickstart is synthetic endoscopy, ViT-S, 128×160, a few minutes on 2 CPU cores.
+#: the paper's; the quickstart is synthetic endoscopy, ViT-S, 96×128, about 3 minutes on 2 CPU cores
+#: (benchmarks/README.md, "The default job").
 PRESETS: dict[str, dict[str, Any]] = {
     "quickstart": dict(
         data="synthetic",
         backbone="vits",
-        height=128,
-        width=160,
+        height=96,
+        width=128,
         max_steps=60,
         warmup_steps=40,
         batch_size=4,
@@ -134,13 +135,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 #: What each preset is, in the line ``train`` prints.
 PRESET_SUMMARIES: dict[str, str] = {
-    "quickstart": "built-in synthetic endoscopy, ViT-S DepthNet at 128×160, 60 steps (a few minutes on a CPU)",
+    "quickstart": "built-in synthetic endoscopy, ViT-S DepthNet at 96×128, 60 steps (about 3 minutes on a 2-core CPU)",
     "paper": "the paper's settings: ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps",
 }
 
 
 def quickstart_config(**overrides: Any) -> TrainConfig:
-    """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 128×160, 60 steps."""
+    """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 96×128, 60 steps."""
     return TrainConfig.from_dict({**PRESETS["quickstart"], **overrides})
 
 

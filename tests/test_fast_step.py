@@ -218,8 +218,8 @@ def test_a_changed_decoder_lr_does_not_resume_and_an_older_checkpoint_has_none(t
 
 
 def test_the_layout_is_chosen_by_device_and_input_size(tmp_path) -> None:
-    """Channels-last where it was measured faster (a CPU at the quickstart's 128x160, CUDA), NCHW on a CPU at the
-    paper's 256x320 (its channels-last weight gradients are slower there); an explicit choice wins."""
+    """Channels-last where it was measured faster (a CPU at 128x160, the quickstart's earlier size; CUDA), NCHW on
+    a CPU at the paper's 256x320 (its channels-last weight gradients are slower there); an explicit choice wins."""
     config = quickstart_config(output_dir=str(tmp_path), lighting=True, height=128, width=160)
     paper_size = config.with_options(height=256, width=320)
     cpu, cuda = torch.device("cpu"), torch.device("cuda")

@@ -25,8 +25,8 @@ def test_no_argument_is_the_quickstart_and_other_data_the_paper() -> None:
     assert preset == "quickstart" and _options(config) == _options(quickstart_config())
     assert (config.model.backbone, config.data.height, config.data.width, config.optimisation.max_steps) == (
         "vits",
+        96,
         128,
-        160,
         60,
     )
     config, preset = _resolve("--data", "scared", "--data-path", "x")

@@ -1,7 +1,7 @@
 """``python -m endodac_recipe.train``: train EndoDAC, then evaluate and export the adapter.
 
 With no arguments it uses the quickstart preset: the built-in synthetic endoscopy data (generated on first
-use) with a small ViT-S DepthNet at 128×160, a few minutes on a CPU; it evaluates on the synthetic test
+use) with a small ViT-S DepthNet at 96×128, about 3 minutes on a 2-core CPU; it evaluates on the synthetic test
 split and exports the adapter. ``--preset paper`` starts from the paper's settings instead (the default for
 other data and with ``--config``). ``--config run.yaml`` and one flag per option override the preset; the
 resolved config is saved as ``<output-dir>/config.yaml``. Multi-process: ``accelerate launch --num_processes 2
