@@ -76,9 +76,12 @@ def _worker(spec: dict) -> None:
     from endodac_recipe.system import build_system
 
     try:
-        from endodac_recipe.trainer import build_optimizers
-    except ImportError:  # a --baseline-tree from before the trainer module (e.g. 4c8c4d6)
-        from endodac_recipe.training import build_optimizers
+        from endodac_recipe.optimisers import build_optimizers
+    except ImportError:  # a --baseline-tree from before the optimisers module
+        try:
+            from endodac_recipe.trainer import build_optimizers
+        except ImportError:  # ... and from before the trainer module (e.g. 4c8c4d6)
+            from endodac_recipe.training import build_optimizers
 
     if spec["threads"]:
         torch.set_num_threads(spec["threads"])

@@ -22,8 +22,8 @@ from torch import nn
 from endodac_recipe.config import quickstart_config
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
+from endodac_recipe.optimisers import build_optimizers, fused_adamw_runs_on
 from endodac_recipe.system import build_system
-from endodac_recipe.trainer import build_optimizers, fused_adamw_runs_on
 from endodac_recipe.training_checkpoint import check_resumed_config
 
 

@@ -19,10 +19,11 @@ from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint
 from endodac_recipe.cli.train import build_parser as train_parser
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, resolve_arguments
 from endodac_recipe.data.errors import DataError
+from endodac_recipe.optimisers import fused_adamw_runs_on
 from endodac_recipe.run import Run as RunFiles
 from endodac_recipe.run import load_trained_system
 from endodac_recipe.system import build_system
-from endodac_recipe.trainer import TrainingDivergedError, fused_adamw_runs_on, train
+from endodac_recipe.trainer import TrainingDivergedError, train
 from recipe_fixtures import (
     TINY_SYNTHETIC,
     CommandResult,
