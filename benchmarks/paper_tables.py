@@ -154,9 +154,9 @@ PRESETS: dict[str, Preset] = {
         notes="pipeline check only; numbers mean nothing at 3 steps",
         curve_points=1,
     ),
-    # 96x128 frames (the ViT at 84x112), 200 steps per trained row. Measured on 2 CPU cores: foundation about
-    # 20 min alone, a row with the lighting modules about 4.5 s per step (15-20 min with its evaluations),
-    # without them 1.3 s; see benchmarks/README.md.
+    # 96x128 frames (the ViT at 84x112), 200 steps per trained row. Measured on 2 quiet CPU cores (2026-12-22):
+    # foundation about 9 min, a row with the lighting modules about 2.4 s per step (about 9 min with its
+    # evaluations), without them 0.8 s; see benchmarks/README.md.
     "cpu": Preset(
         foundation=FoundationConfig(height=96, width=128, frames=480, steps=500, pose_steps=120, batch_size=8),
         target_frames=300,

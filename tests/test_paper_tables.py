@@ -20,6 +20,14 @@ def _paper_tables():
     return load_benchmark("paper_tables")
 
 
+def _per_sequence(out: Path, run: str) -> Path:
+    path = out / "per_sequence.json"
+    command = [sys.executable, str(ROOT / "benchmarks" / "per_sequence.py"), "--tables", str(out), "--runs", run]
+    done = subprocess.run([*command, "--json", str(path)], capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return path
+
+
 def _status(rows) -> dict[str, str]:
     """Each expectation's status by its text up to its figures: "A beats B (protocol" or the sentence."""
     return {text.split(":")[0].split(";")[0]: status for text, status in _paper_tables().expectations(rows)}
@@ -126,6 +134,13 @@ def test_smoke_preset_writes_the_three_files_with_finite_numbers(tmp_path):
     assert "| endodac |" in markdown and "Abs Rel" in markdown and "## Depth aligned" in markdown
     png = (out / "paper_tables.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    # per_sequence.py's means per sequence of the test split average back to each row's figure (every frame counted)
+    per = json.loads(_per_sequence(out, "endodac-s0-3steps").read_text())["rows"]
+    for name, variant in (("zero_shot", "zero_shot"), ("constant", "constant"), ("endodac-s0-3steps", "endodac")):
+        for protocol in ("median_scaled", "aligned"):
+            got = per[name][protocol]
+            assert got["all"] == pytest.approx(rows[variant][protocol]["abs_rel"], rel=1e-4), (name, protocol)
+            assert len(got) > 2  # two test sequences at least, and the mean over them
     # A second call reuses every finished part (foundation, data, rows) instead of training again.
     again = _smoke(out, timeout=300)
     reused = {r["variant"]: r for r in json.loads((out / "paper_tables.json").read_text())["rows"]}
