@@ -71,17 +71,20 @@ def _worker(spec: dict) -> None:
 
     import torch
 
+    import endodac_recipe
     from endodac_recipe.config import quickstart_config
     from endodac_recipe.data.samples import TrainBatch
     from endodac_recipe.system import build_system
 
-    try:
+    # Chosen by the files of the tree imported, not by trying imports: an editable install of another tree can
+    # serve a submodule this tree lacks.
+    package = Path(endodac_recipe.__file__).parent
+    if (package / "optimisers.py").is_file():
         from endodac_recipe.optimisers import build_optimizers
-    except ImportError:  # a --baseline-tree from before the optimisers module
-        try:
-            from endodac_recipe.trainer import build_optimizers
-        except ImportError:  # ... and from before the trainer module (e.g. 4c8c4d6)
-            from endodac_recipe.training import build_optimizers
+    elif (package / "trainer.py").is_file():  # a --baseline-tree from before the optimisers module
+        from endodac_recipe.trainer import build_optimizers
+    else:  # ... and from before the trainer module (e.g. 4c8c4d6)
+        from endodac_recipe.training import build_optimizers
 
     if spec["threads"]:
         torch.set_num_threads(spec["threads"])
