@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from torch import nn
 
@@ -50,10 +51,48 @@ dist.destroy_process_group()
 """
 
 
-def _run(script: Path, out: Path, processes: int) -> None:
+# The recipe's three ResNet-18 networks at a small size: each rank runs its half of one global batch of 4 pairs in
+# train mode (their BatchNorm layers synchronised when N > 1), the loss is a mean over the global batch, and the
+# gradients are summed over the ranks as DDP's average of per-rank means does.
+_NETWORKS_WORKER = """
+import os, sys, torch
+import torch.distributed as dist
+from endodac_recipe.models.batching import synchronise_batch_norms
+from endodac_recipe.models.lighting import AppearanceFlowNet, OpticalFlowNet
+from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
+
+dist.init_process_group("gloo")
+rank, world = dist.get_rank(), dist.get_world_size()
+torch.manual_seed(0)
+nets = {"pose": PoseIntrinsicsNet(), "position": OpticalFlowNet(), "transform": AppearanceFlowNet()}
+source, target = torch.rand(4, 3, 64, 64), torch.rand(4, 3, 64, 64)
+src, tgt = source.chunk(world)[rank], target.chunk(world)[rank]
+losses = {
+    "pose": lambda out: out.T[:, :3].square().sum() + out.K[:, :2, :3].square().sum() * 1e-4,
+    "position": lambda out: sum(f.square().sum() for f in out.flow),
+    "transform": lambda out: sum(a.sin().sum() for a in out.appearance_flow),
+}
+saved = {}
+for name, net in nets.items():
+    net.train()
+    if world > 1 and sys.argv[2] == "synchronised":
+        assert synchronise_batch_norms(net) > 0
+    (losses[name](net(src, tgt)) / 4).backward()
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in net.parameters()]
+    for g in grads:
+        dist.all_reduce(g)
+    saved[name] = {"grads": grads, "state": {k: v.clone() for k, v in net.state_dict().items()}}
+torch.save(saved, os.path.join(sys.argv[1], f"networks-{sys.argv[2]}-rank{rank}-of{world}.pt"))
+dist.destroy_process_group()
+"""
+
+
+def _run(script: Path, out: Path, processes: int, *arguments: str) -> None:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(processes)]
-    result = subprocess.run([*command, str(script), str(out)], env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [*command, str(script), str(out), *arguments], env=env, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-3000:]
 
 
@@ -92,3 +131,34 @@ def test_in_one_process_it_is_batch_norm_and_the_state_dict_is_unchanged() -> No
         assert torch.equal(a, b)
     net.eval(), reference.eval()
     torch.testing.assert_close(net(x), reference(x), atol=0, rtol=0)
+
+
+def _norm_relative(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
+    """||a - b|| / ||a|| over all tensors together, in float64."""
+    difference = sum(float((x.double() - y.double()).square().sum()) for x, y in zip(a, b, strict=True))
+    return (difference / sum(float(x.double().square().sum()) for x in a)) ** 0.5
+
+
+@pytest.mark.slow  # three torchrun launches of three ResNet-18s: about 40 s on 2 cores
+def test_the_recipes_resnet_networks_in_two_processes_get_one_process_gradients(tmp_path: Path) -> None:
+    """Pose-Intrinsics, optical-flow and appearance-flow networks: two processes with the synchronised BatchNorm give
+    the gradients and running statistics of one process over the same global batch, each network within 1e-3
+    (norm-relative); with per-process statistics (plain BatchNorm) they are at least ten times further off."""
+    script = tmp_path / "networks.py"
+    script.write_text(_NETWORKS_WORKER)
+    _run(script, tmp_path, 1, "synchronised")
+    _run(script, tmp_path, 2, "synchronised")
+    _run(script, tmp_path, 2, "per-process")
+    one = torch.load(tmp_path / "networks-synchronised-rank0-of1.pt", weights_only=True)
+    two = [torch.load(tmp_path / f"networks-synchronised-rank{r}-of2.pt", weights_only=True) for r in (0, 1)]
+    plain = torch.load(tmp_path / "networks-per-process-rank0-of2.pt", weights_only=True)
+    assert set(one) == {"pose", "position", "transform"}
+    for name, expected in one.items():
+        apart = _norm_relative(expected["grads"], plain[name]["grads"])
+        for rank in (0, 1):
+            error = _norm_relative(expected["grads"], two[rank][name]["grads"])
+            print(f"{name} rank {rank}: synchronised {error:.1e}, per-process statistics {apart:.1e}")
+            assert error < 1e-3 and 10 * error < apart, (name, rank, error, apart)
+            running = [v for k, v in expected["state"].items() if "running" in k]
+            got = [v for k, v in two[rank][name]["state"].items() if "running" in k]
+            assert running and _norm_relative(running, got) < 1e-4, name
