@@ -11,7 +11,7 @@ all that inference needs (``scales=(0,)``). The paper's Table 1 gives 13.8 ms ag
 Runs are interleaved (one of each per round) and the median is reported, so that load from other
 processes on a shared CPU affects both sides alike.
 
-A second table puts the merged DepthNet exported to ONNX (``endodac_recipe.deploy.export_onnx``: scale-0
+A second table puts the merged DepthNet exported to ONNX (``endodac_recipe.artifacts.onnx.export_onnx``: scale-0
 disparity and depth, the ViT's resize inside) on onnxruntime's CPU provider, with torch's thread count,
 beside the same network in PyTorch eager, interleaved in the same way (needs ``dvlora[deploy]``;
 ``--no-onnxruntime`` skips it).
@@ -101,7 +101,7 @@ def onnxruntime_table(
 
     Both sides compute the same thing: the scale-0 disparity and its depth for (batch, 3, H, W) frames.
     """
-    from endodac_recipe.deploy import DeployableDepthNet, OnnxDepthNet, export_onnx
+    from endodac_recipe.artifacts.onnx import DeployableDepthNet, OnnxDepthNet, export_onnx
 
     print(
         f"\nmerged EndoDAC, scale 0 + depth: PyTorch eager vs onnxruntime (CPU provider, {torch.get_num_threads()} threads)"

@@ -33,7 +33,7 @@ import paper_tables  # noqa: E402
 
 from endodac_recipe.config import TrainConfig  # noqa: E402
 from endodac_recipe.data import build_train_dataset, collate_train  # noqa: E402
-from endodac_recipe.foundation import build_foundation  # noqa: E402
+from endodac_recipe.foundation.build import build_foundation  # noqa: E402
 from endodac_recipe.models.lighting import AppearanceFlowNet  # noqa: E402
 
 

@@ -50,17 +50,17 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
+from endodac_recipe.artifacts.loaded_model import model_of_run  # noqa: E402
 from endodac_recipe.config import TrainConfig  # noqa: E402
 from endodac_recipe.data import ensure_synthetic_dataset, synthetic_domain  # noqa: E402
 from endodac_recipe.data.scared import ScaredDepthEvalDataset  # noqa: E402
-from endodac_recipe.evaluation import evaluate_depth, evaluate_model, predict_scaled_disparity  # noqa: E402
-from endodac_recipe.foundation import Foundation, FoundationConfig, build_foundation, zero_shot_summaries  # noqa: E402
-from endodac_recipe.loaded_model import model_of_run  # noqa: E402
+from endodac_recipe.evaluation.evaluate import evaluate_depth, evaluate_model, predict_scaled_disparity  # noqa: E402
+from endodac_recipe.foundation.build import Foundation, FoundationConfig, build_foundation, zero_shot_summaries  # noqa: E402
 from endodac_recipe.metrics import DepthProtocol  # noqa: E402
 from endodac_recipe.models import load_depth_anything, parameter_breakdown  # noqa: E402
-from endodac_recipe.relative_depth import align_disparity_to_depth  # noqa: E402
-from endodac_recipe.run import Run  # noqa: E402
-from endodac_recipe.trainer import Trainer, TrainResult, train  # noqa: E402
+from endodac_recipe.objective.relative_depth import align_disparity_to_depth  # noqa: E402
+from endodac_recipe.training.run_folder import RunFolder  # noqa: E402
+from endodac_recipe.training.trainer import Trainer, TrainResult, train  # noqa: E402
 
 #: The trained rows and what each changes from the shared options. Every row but ``endodac_paper`` uses the
 #: project's starts (:data:`ADAPTED`: decoders from Depth Anything's head, temporal pose order, pose scale);
@@ -168,7 +168,7 @@ PRESETS: dict[str, Preset] = {
     # The paper's sizes for one GPU: ViT-B at 224x280 (frames 256x320), thousands of steps.
     "gpu": Preset(
         foundation=FoundationConfig(
-            encoder="vitb",
+            backbone="vitb",
             height=256,
             width=320,
             frames=6000,
@@ -215,7 +215,7 @@ def row_config(
         output_dir=str(run_dir),
         data="synthetic",
         data_path=str(target),
-        backbone=f.encoder,
+        backbone=f.backbone,
         version=f.version,
         weights=str(foundation.weights),
         pose_weights=str(foundation.pose_weights),
@@ -300,7 +300,7 @@ def _resumed(config: TrainConfig) -> TrainConfig:
 
 def _start_only(config: TrainConfig) -> TrainResult:
     """A row's networks before their first step (a checkpoint at step 0, so the run folder loads)."""
-    run = Run(Path(config.run.output_dir))
+    run = RunFolder(Path(config.run.output_dir))
     trainer = Trainer(_resumed(config) if run.checkpoint.exists() else config, quiet=True)
     trainer.checkpoint()
     return trainer.finish()
@@ -312,7 +312,7 @@ def _train_with_curve(config: TrainConfig, steps: int, points: int, target: Path
     The curve (``paper_curve.json`` in the run folder) is kept after each piece, so an interrupted row goes on
     where it stopped; the photometric loss and the predicted motion are per step.
     """
-    run = Run(Path(config.run.output_dir))
+    run = RunFolder(Path(config.run.output_dir))
     path = run.root / "paper_curve.json"
     curve = (
         json.loads(path.read_text())
@@ -657,7 +657,7 @@ def retime_inference(output: Path, preset: Preset, repeats: int = 20) -> dict[st
     ``zero_shot``, each run folder's networks for the trained rows) on one target test frame, interleaved
     over ``repeats`` rounds, and writes the medians into the row files (``inference_retimed``: True).
     """
-    from endodac_recipe.exports import load_model
+    from endodac_recipe.artifacts import load_model
 
     f = preset.foundation
     foundation = build_foundation(output / "foundation", f, progress=False)

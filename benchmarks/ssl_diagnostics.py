@@ -50,12 +50,12 @@ from endodac_recipe.data.scared import (  # noqa: E402
     write_split_file,
 )
 from endodac_recipe.data.synthetic import sequence_layout  # noqa: E402
-from endodac_recipe.foundation import read_foundation  # noqa: E402
-from endodac_recipe.geometry import disp_to_depth, warp_image  # noqa: E402
-from endodac_recipe.losses import edge_aware_smoothness, normalise_disparity, photometric_error  # noqa: E402
+from endodac_recipe.foundation.build import read_foundation  # noqa: E402
 from endodac_recipe.metrics import DepthEvaluation, DepthProtocol  # noqa: E402
 from endodac_recipe.models import apply_dvlora, load_depth_anything, warm_start_decoders  # noqa: E402
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet  # noqa: E402
+from endodac_recipe.objective.geometry import disp_to_depth, warp_image  # noqa: E402
+from endodac_recipe.objective.losses import edge_aware_smoothness, normalise_disparity, photometric_error  # noqa: E402
 
 #: The draw's seed: not the paper tables' target seed (1000), so no frame of its test split is seen here.
 DRAW_SEED = 2000

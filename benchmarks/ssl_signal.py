@@ -12,8 +12,8 @@ For each domain (``default``, ``source``, ``target``, and ``target`` without sen
 default domain's 0.01 instead of its 0.03: the same scenes, trajectories and light), size and
 frame spacing k, with the true K (the frame_data JSON's) and the true relative poses
 (``T = P_s P_t^-1``, :func:`endodac_recipe.data.relative_pose`: target camera to source camera, as
-:func:`endodac_recipe.geometry.warp_image` takes it), every target frame t is warped from t - k and
-t + k and scored with the recipe's :func:`endodac_recipe.losses.photometric_error` (0.85 SSIM + 0.15 L1),
+:func:`endodac_recipe.objective.geometry.warp_image` takes it), every target frame t is warped from t - k and
+t + k and scored with the recipe's :func:`endodac_recipe.objective.losses.photometric_error` (0.85 SSIM + 0.15 L1),
 the per-pixel minimum over the two sources (monodepth2's ``min`` reprojection, without auto-masking),
 averaged over pixels and frames, for
 
@@ -28,7 +28,7 @@ averaged over pixels and frames, for
 
 ``gap`` is (constant - true) / constant, ``gap shifted`` (shifted - true) / shifted; ``gap, mean over
 t±k`` is the constant's gap with the two sources' errors averaged instead of the per-pixel minimum (what the
-recipe's :func:`endodac_recipe.losses.main_loss` does, as EndoDAC's "1/2 sum_f", there with the occlusion
+recipe's :func:`endodac_recipe.objective.losses.main_loss` does, as EndoDAC's "1/2 sum_f", there with the occlusion
 mask and the lighting modules' refined target, left out here). The flow columns
 are the median and 90th percentile (over pixels and both sources) of the depth-dependent flow, the
 distance in pixels between where a pixel lands with the true depth and with the constant depth, and
@@ -70,8 +70,8 @@ from endodac_recipe.data import (  # noqa: E402
 from endodac_recipe.data.images import load_rgb, pil_to_tensor  # noqa: E402
 from endodac_recipe.data.scared import frame_data_path, image_path  # noqa: E402
 from endodac_recipe.data.synthetic import sequence_layout  # noqa: E402
-from endodac_recipe.geometry import backproject, invert_intrinsics, project, warp_image  # noqa: E402
-from endodac_recipe.losses import photometric_error  # noqa: E402
+from endodac_recipe.objective.geometry import backproject, invert_intrinsics, project, warp_image  # noqa: E402
+from endodac_recipe.objective.losses import photometric_error  # noqa: E402
 
 #: (label, synthetic_domain name, overrides, seed, frames at 96x128): the data of the CPU experiment.
 DOMAINS: tuple[tuple[str, str, dict[str, Any], int, int], ...] = (

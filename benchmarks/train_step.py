@@ -1,6 +1,6 @@
 """The full EndoDAC training step, variants timed side by side in one run.
 
-One step is what ``endodac_recipe.trainer.Trainer.train_step`` does per batch: the flow stage (forward, backward,
+One step is what ``endodac_recipe.training.trainer.Trainer.train_step`` does per batch: the flow stage (forward, backward,
 AdamW step of the optical-flow network) and the main stage (forward, backward, AdamW step of DepthNet
 adapters, Pose-Intrinsics and appearance-flow networks); with ``--lighting off`` variants, the main
 stage only. Random weights and a random batch (speed does not depend on values).
@@ -47,13 +47,14 @@ HERE = Path(__file__).resolve().parent.parent
 
 # (label, tree: None = this one, build_system options, lighting)
 VARIANTS_HERE = [
-    # The default layout is chosen by device and input size (endodac_recipe.system.channels_last_pays).
+    # The default layout is chosen by device and input size (endodac_recipe.training.system.channels_last_pays).
     ("default: batched frames, layout by size, fused AdamW", {}, True),
     (
         "per-frame calls, NCHW, AdamW loop (the old path)",
         {"batch_sources": False, "channels_last": False, "fused": False},
         True,
     ),
+    ("per-frame calls, NCHW, fused AdamW", {"batch_sources": False, "channels_last": False}, True),
     ("batched frames, NCHW", {"channels_last": False}, True),
     ("batched frames, channels-last", {"channels_last": True}, True),
     # AdamW's per-tensor loop (torch's CPU default) in place of the fused kernel: the same update.
@@ -74,16 +75,21 @@ def _worker(spec: dict) -> None:
     import endodac_recipe
     from endodac_recipe.config import quickstart_config
     from endodac_recipe.data.samples import TrainBatch
-    from endodac_recipe.system import build_system
 
     # Chosen by the files of the tree imported, not by trying imports: an editable install of another tree can
     # serve a submodule this tree lacks.
     package = Path(endodac_recipe.__file__).parent
-    if (package / "optimisers.py").is_file():
+    if (package / "training" / "optimisers.py").is_file():  # the stage packages (2026-12-22 on)
+        from endodac_recipe.training.optimisers import build_optimizers
+        from endodac_recipe.training.system import build_system
+    elif (package / "optimisers.py").is_file():  # a --baseline-tree with flat modules
         from endodac_recipe.optimisers import build_optimizers
-    elif (package / "trainer.py").is_file():  # a --baseline-tree from before the optimisers module
+        from endodac_recipe.system import build_system
+    elif (package / "trainer.py").is_file():  # ... from before the optimisers module
+        from endodac_recipe.system import build_system
         from endodac_recipe.trainer import build_optimizers
     else:  # ... and from before the trainer module (e.g. 4c8c4d6)
+        from endodac_recipe.system import build_system
         from endodac_recipe.training import build_optimizers
 
     if spec["threads"]:
@@ -100,7 +106,9 @@ def _worker(spec: dict) -> None:
     if "device" in inspect.signature(build_system).parameters:  # the layout is chosen for the device it trains on
         options["device"] = device
     system = build_system(config, **options).to(device)
-    main_opt, flow_opt = build_optimizers(system, config)
+    # From 2026-12-22 build_optimizers takes the optimisation options; a --baseline-tree before that, the config.
+    takes_group = "optimisation" in inspect.signature(build_optimizers).parameters
+    main_opt, flow_opt = build_optimizers(system, config.optimisation if takes_group else config)
     for group in [g for opt in (main_opt, flow_opt) if opt is not None for g in opt.param_groups]:
         if fused is not None:  # AdamW.step reads the group's flag at every step
             group["fused"] = fused
@@ -327,8 +335,9 @@ def main(argv: list[str] | None = None) -> None:
     common = dict(config=args.config, threads=args.threads, device=args.device, clock=args.clock, warmup=args.warmup)
     plan: list[tuple[str, Path, dict]] = []
     if args.baseline_tree is not None:
-        if not (args.baseline_tree / "endodac_recipe" / "system.py").is_file():
-            parser.error(f"--baseline-tree {args.baseline_tree} holds no endodac_recipe/system.py")
+        package = args.baseline_tree / "endodac_recipe"
+        if not any((package / name).is_file() for name in ("system.py", "training/system.py")):
+            parser.error(f"--baseline-tree {args.baseline_tree} holds no endodac_recipe (no system.py)")
         for lighting in (True, False) if args.variants == "all" else (True,):
             plan.append(
                 (

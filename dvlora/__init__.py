@@ -24,7 +24,8 @@ from .files import check_safetensors_file
 from .hotswap import hotswap_adapter
 from .layer import DVLoraLayer, DVLoraTunerLayer, Linear
 from .model import DVLoraModel, check_adapter_name
-from .phase import PhaseScheduler, check_optimizer, get_phase, set_phase
+from .parameters import ParameterCounts, parameter_counts
+from .phase import PhaseScheduler, check_optimizer, get_phase, make_lora_only, set_phase
 from .registry import register_peft_method
 
 __version__ = "0.1.0"
@@ -46,6 +47,7 @@ __all__ = [
     "DVLoraPeftType",
     "DVLoraTunerLayer",
     "Linear",
+    "ParameterCounts",
     "PhaseScheduler",
     "ViTBackbone",
     "add_neck_residuals",
@@ -60,6 +62,8 @@ __all__ = [
     "find_vit_backbone",
     "get_phase",
     "hotswap_adapter",
+    "make_lora_only",
+    "parameter_counts",
     "register_peft_method",
     "require_vit_backbone",
     "save_as_lora",

@@ -19,13 +19,15 @@ from a second adapter.
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import torch
 from timm.layers import LayerNorm2d
 from torch import nn
 
+from .backbone import ViTBackbone, require_vit_backbone
+from .config import default_conv_neck_layers
 from .layer import DVLoraTunerLayer
 
 #: Attribute name of the ConvNeck holder on a transformer block. It must not contain the method prefix:
@@ -317,6 +319,43 @@ class ConvNeckResidual(nn.Module):
         return add_neck_residuals(tokens, self.necks, self.grid.hw, self.num_prefix_tokens)
 
 
+# ------------------------------------------------------------------------ placement (the one place it is decided)
+def neck_layers_for(conv_neck_layers: Sequence[int] | None, backbone: ViTBackbone) -> list[int]:
+    """The block indices of ``backbone`` that get a ConvNeck: ``conv_neck_layers``, or the default placement
+    (:func:`dvlora.default_conv_neck_layers`) when it is None; checked against the block count."""
+    layers = default_conv_neck_layers(backbone.num_blocks) if conv_neck_layers is None else list(conv_neck_layers)
+    if layers and max(layers) >= backbone.num_blocks:
+        raise ValueError(
+            f"DVLoraConfig.conv_neck_layers has block index {max(layers)}, but the model has {backbone.num_blocks} "
+            f"transformer blocks (valid indices 0..{backbone.num_blocks - 1})."
+        )
+    return layers
+
+
+def neck_sites(backbone: ViTBackbone, layers: Sequence[int]) -> tuple[TokenGrid | None, list[tuple[str, nn.Module]]]:
+    """Prepare ``backbone`` for ConvNeck blocks after the blocks ``layers``; returns the patch grid they read and
+    the (path, block) of each site.
+
+    Installs, once per backbone, the patch-grid tracker and (for models that check their input size) the
+    image-size check; with no layers it installs nothing. PEFT's injection (:class:`dvlora.DVLoraModel`) and
+    :func:`attach_conv_necks` (a merged model without PEFT) both place their blocks through this function.
+    """
+    if not layers:
+        return None, []
+    grid = ensure_grid_tracker(backbone.patch_conv)
+    if backbone.image_check is not None:
+        ensure_image_size_check(backbone.image_check, backbone.patch_size)
+    return grid, [(backbone.block_paths[index], backbone.blocks[index]) for index in layers]
+
+
+def add_neck_holder(block: nn.Module, path: str, holder: nn.Module) -> None:
+    """Put ``holder`` (a :class:`ConvNeckLayer` or :class:`ConvNeckResidual`) on ``block`` and hook its output."""
+    if hasattr(block, NECK_ATTR):
+        raise ValueError(f"Cannot add a ConvNeck to {path}: it already has an attribute '{NECK_ATTR}'.")
+    block.add_module(NECK_ATTR, holder)
+    attach_neck_hook(block)
+
+
 def attach_conv_necks(model: nn.Module, config: Any, num_adapters: int = 1) -> nn.Module:
     """Give a plain base model the ConvNeck blocks that ``merge_and_unload`` leaves in a merged model.
 
@@ -332,30 +371,14 @@ def attach_conv_necks(model: nn.Module, config: Any, num_adapters: int = 1) -> n
     Returns:
         ``model``, changed in place.
     """
-    from .backbone import require_vit_backbone
-    from .config import default_conv_neck_layers
-
     backbone = require_vit_backbone(model, "ConvNeck")
-    layers = config.conv_neck_layers
-    if layers is None:
-        layers = default_conv_neck_layers(backbone.num_blocks)
-    grid = ensure_grid_tracker(backbone.patch_conv) if layers else None
-    if layers and backbone.image_check is not None:
-        ensure_image_size_check(backbone.image_check, backbone.patch_size)
+    grid, sites = neck_sites(backbone, neck_layers_for(config.conv_neck_layers, backbone))
     bottleneck = bottleneck_width(backbone.embed_dim, config.conv_neck_ratio)
     reference = backbone.patch_conv.weight
-    for index in layers:
-        if index >= backbone.num_blocks:
-            raise ValueError(
-                f"conv_neck_layers has block index {index}, but the model has {backbone.num_blocks} transformer blocks."
-            )
-        block = backbone.blocks[index]
-        if hasattr(block, NECK_ATTR):
-            raise ValueError(f"{backbone.block_paths[index]} already has a '{NECK_ATTR}'.")
+    for path, block in sites:
         necks = [
             ConvNeck(backbone.embed_dim, bottleneck, config.conv_neck_kernel_size).to(reference.device)
             for _ in range(num_adapters)
         ]
-        block.add_module(NECK_ATTR, ConvNeckResidual(necks, backbone.num_prefix_tokens, grid))
-        attach_neck_hook(block)
+        add_neck_holder(block, path, ConvNeckResidual(necks, backbone.num_prefix_tokens, grid))
     return model

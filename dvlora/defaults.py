@@ -30,7 +30,8 @@ from peft.utils.error import NoMatchingPeftModuleError
 from torch import nn
 
 from .backbone import ViTBackbone, find_vit_backbone, require_vit_backbone
-from .config import DVLoraConfig, default_conv_neck_layers
+from .config import DVLoraConfig
+from .convneck import neck_layers_for
 
 _SHOW = 12  # how many names an error message lists before it summarises
 # Private (not dataclass fields, so never saved): the alternatives a default was resolved to so far.
@@ -132,17 +133,9 @@ def _resolve_neck_layers(config: DVLoraConfig, model: nn.Module, backbone: ViTBa
             stacklevel=5,
         )
         return []
-    if config.conv_neck_layers is None:
-        return default_conv_neck_layers(backbone.num_blocks)
-    if config.conv_neck_layers:
-        backbone = backbone or require_vit_backbone(model, "ConvNeck")
-        last = max(config.conv_neck_layers)
-        if last >= backbone.num_blocks:
-            raise ValueError(
-                f"DVLoraConfig.conv_neck_layers has block index {last}, but the model has {backbone.num_blocks} "
-                f"transformer blocks (valid indices 0..{backbone.num_blocks - 1})."
-            )
-    return list(config.conv_neck_layers)
+    if config.conv_neck_layers is not None and not config.conv_neck_layers:
+        return []  # no neck: no ViT needed
+    return neck_layers_for(config.conv_neck_layers, backbone or require_vit_backbone(model, "ConvNeck"))
 
 
 def resolve_for_model(config: DVLoraConfig, model: nn.Module) -> tuple[ViTBackbone | None, list[int]]:

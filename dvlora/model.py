@@ -21,11 +21,10 @@ from .convneck import (
     NECK_DICT,
     ConvNeckLayer,
     ConvNeckResidual,
-    attach_neck_hook,
+    add_neck_holder,
     bottleneck_width,
     detach_neck_hook,
-    ensure_grid_tracker,
-    ensure_image_size_check,
+    neck_sites,
     remove_grid_tracker,
     remove_image_size_check,
 )
@@ -166,29 +165,20 @@ class DVLoraModel(BaseTuner):
         neck_layers: list[int],
         autocast_adapter_dtype: bool,
     ) -> None:
-        grid = ensure_grid_tracker(backbone.patch_conv)
-        if backbone.image_check is not None:
-            ensure_image_size_check(backbone.image_check, backbone.patch_size)
+        grid, sites = neck_sites(backbone, neck_layers)
         bottleneck = bottleneck_width(backbone.embed_dim, config.conv_neck_ratio)
         reference = backbone.patch_conv.weight
         if autocast_adapter_dtype and reference.dtype in (torch.float16, torch.bfloat16):
             reference = reference.float()  # like PEFT's adapter dtype autocast: adapter weights stay fp32
-        for index in neck_layers:
-            block = backbone.blocks[index]
+        for path, block in sites:
             holder = block._modules.get(NECK_ATTR)
             if holder is None:
-                if hasattr(block, NECK_ATTR):
-                    raise ValueError(
-                        f"Cannot add a ConvNeck to {backbone.block_paths[index]}: it already has an attribute "
-                        f"'{NECK_ATTR}'."
-                    )
                 holder = ConvNeckLayer(backbone.embed_dim, backbone.num_prefix_tokens, grid)
                 holder.train(block.training)
-                block.add_module(NECK_ATTR, holder)
-                attach_neck_hook(block)
+                add_neck_holder(block, path, holder)
             elif not isinstance(holder, ConvNeckLayer):
                 raise ValueError(
-                    f"{backbone.block_paths[index]}.{NECK_ATTR} is a {type(holder).__name__} (a merged ConvNeck?); "
+                    f"{path}.{NECK_ATTR} is a {type(holder).__name__} (a merged ConvNeck?); "
                     "add adapters to the unmerged model instead."
                 )
             holder.update_layer(

@@ -172,3 +172,20 @@ class PhaseScheduler:
 
     def __repr__(self) -> str:
         return f"PhaseScheduler(phase={self.phase!r}, num_steps={self.num_steps}, warmup_steps={self.warmup_steps})"
+
+
+def make_lora_only(model: nn.Module, adapter_names: Sequence[str] | None = None) -> None:
+    """Make DV-LoRA plain LoRA: u = v = 1 and frozen, A and B trainable, i.e. ``W + (alpha/r) B A``.
+
+    EndoDAC's ablation (i) of Table 2 ("LoRA" beside "DV-LoRA"), keeping the ConvNeck blocks. It sets the
+    ``"lora"`` phase of ``adapter_names`` (default: each layer's active adapters); drive such a model without a
+    :class:`PhaseScheduler`, whose switch to ``"vector"`` would train u and v again. With u = v = 1 the adapter
+    converts exactly to a PEFT LoRA adapter (:func:`dvlora.save_as_lora`).
+    """
+    with torch.no_grad():
+        for _, layer in _dvlora_layers(model):
+            for adapter in adapter_names if adapter_names is not None else layer.active_adapters:
+                if adapter in layer.dvlora_u:
+                    layer.dvlora_u[adapter].fill_(1.0)
+                    layer.dvlora_v[adapter].fill_(1.0)
+    set_phase(model, "lora", adapter_names)

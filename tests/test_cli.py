@@ -78,3 +78,25 @@ def test_endodac_help_imports_no_heavy_library(argv: list[str]) -> None:
     result = _probe("endodac_recipe.cli", *argv)
     assert result["code"] == 0
     assert result["heavy"] == [], f"endodac {' '.join(argv)} imported {result['heavy']}"
+
+
+def test_prepare_foundation_takes_backbone_and_the_old_encoder_flag_with_a_warning(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from endodac_recipe.cli.prepare import build_parser
+
+    assert build_parser().parse_args(["foundation", "--output", "x", "--backbone", "vitb"]).backbone == "vitb"
+    assert "warning" not in capsys.readouterr().err
+    assert build_parser().parse_args(["foundation", "--output", "x", "--encoder", "vitl"]).backbone == "vitl"
+    err = capsys.readouterr().err
+    assert "--encoder is deprecated" in err and "use --backbone" in err
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["foundation", "--output", "x", "--encoder", "vitg"])
+
+
+def test_a_foundation_manifest_that_names_the_vit_size_encoder_still_reads() -> None:
+    from endodac_recipe.foundation.options import FoundationConfig
+
+    config = FoundationConfig(backbone="vitb", steps=7)
+    old = {**{k: v for k, v in config.to_dict().items() if k != "backbone"}, "encoder": "vitb"}
+    assert FoundationConfig.from_dict(old) == config == FoundationConfig.from_dict(config.to_dict())

@@ -17,7 +17,7 @@ from endodac_recipe.config import (
     config_from_arguments,
     quickstart_config,
 )
-from endodac_recipe.config_groups import GROUPS, flatten_options
+from endodac_recipe.config.groups import GROUPS, flatten_options
 
 
 def test_every_option_is_in_exactly_one_group() -> None:

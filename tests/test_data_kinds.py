@@ -8,6 +8,15 @@ import pytest
 
 from endodac_recipe.cli.evaluate import build_parser as evaluate_parser
 from endodac_recipe.config import TRAIN_DATA, DataOptions, TrainConfig
+from endodac_recipe.config.data_kinds import (
+    DATA_KINDS,
+    DEPTH_EVAL_KINDS,
+    POSE_EVAL_KINDS,
+    SCARED_INTRINSICS,
+    TRAIN_KINDS,
+    data_kind,
+    published_depth_caps,
+)
 from endodac_recipe.data import (
     C3VD_DEPTH_CAP_MM,
     HAMLYN_DEPTH_CAP_MM,
@@ -17,16 +26,7 @@ from endodac_recipe.data import (
     build_pose_eval_dataset,
     build_train_dataset,
 )
-from endodac_recipe.data_kinds import (
-    DATA_KINDS,
-    DEPTH_EVAL_KINDS,
-    POSE_EVAL_KINDS,
-    SCARED_INTRINSICS,
-    TRAIN_KINDS,
-    data_kind,
-    published_depth_caps,
-)
-from endodac_recipe.evaluation import DEPTH_EVAL_DATA, POSE_EVAL_DATA
+from endodac_recipe.evaluation.evaluate import DEPTH_EVAL_DATA, POSE_EVAL_DATA
 from endodac_recipe.metrics import DEPTH_CAPS_MM, SCARED_NORMALISED_INTRINSICS
 
 

@@ -234,8 +234,8 @@ def test_cache_folder_is_keyed_by_every_generator_option(tmp_path: Path, monkeyp
 
 
 def test_training_resolves_the_synthetic_cache_by_frame_count(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from endodac_recipe import training_data as training
     from endodac_recipe.config import quickstart_config
+    from endodac_recipe.training import data as training
 
     monkeypatch.setenv("ENDODAC_DATA_DIR", str(tmp_path))
     calls = []
@@ -245,9 +245,9 @@ def test_training_resolves_the_synthetic_cache_by_frame_count(tmp_path: Path, mo
         return synthetic_cache_root(config)
 
     monkeypatch.setattr(training, "ensure_synthetic_dataset", record)
-    a = training.resolve_data_path(quickstart_config(synthetic_frames=60))
-    b = training.resolve_data_path(quickstart_config(synthetic_frames=90))
-    c = training.resolve_data_path(quickstart_config())
+    a = training.resolve_data_path(quickstart_config(synthetic_frames=60).data)
+    b = training.resolve_data_path(quickstart_config(synthetic_frames=90).data)
+    c = training.resolve_data_path(quickstart_config().data)
     assert len({a, b, c}) == 3 and c == synthetic_cache_root(SyntheticConfig())
     assert [root for root, _ in calls] == [None, None, None]
     assert [cfg.num_frames for _, cfg in calls[:2]] == [60, 90]

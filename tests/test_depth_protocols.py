@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from endodac_recipe.metrics import DepthEvaluation, DepthProtocol
-from endodac_recipe.system import _motion
+from endodac_recipe.training.system import _motion
 
 
 def _gt(seed: int = 0) -> np.ndarray:

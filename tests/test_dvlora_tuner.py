@@ -151,6 +151,45 @@ def test_trainable_count_vit_b14_in_each_phase() -> None:
     assert expected["lora"] == 368_640 and expected["vector"] == 46_176
 
 
+def test_parameter_counts_by_role_from_shapes_with_two_adapters_and_a_saved_module() -> None:
+    """dvlora.parameter_counts against the counts worked out from the layer shapes (paper eq. 2, Fig. 2b)."""
+    vit = tiny_timm_vit(dim=64, depth=4)
+    base = sum(p.numel() for p in vit.parameters())
+    head = sum(p.numel() for p in vit.norm.parameters())
+    config = DVLoraConfig(r=4, conv_neck_layers=[1, 3], modules_to_save=["norm"])
+    model = get_peft_model(vit, config)
+    model.add_adapter("other", DVLoraConfig(r=2, conv_neck_layers=[1]))
+    shapes = [(256, 64), (64, 256)] * 4  # fc1, fc2 of each block (MLP ratio 4)
+    factors = sum(r * i + o * r for r in (4, 2) for o, i in shapes)
+    vectors = sum(r + o for r in (4, 2) for o, i in shapes)
+    b = 64 // 8
+    neck = 3 * (64 * b + 2 * b + b * b * 9 + 2 * b + b * 64 + 2 * 64)  # three necks: blocks 1, 3 and 1 again
+    counts = dvlora.parameter_counts(model)
+    assert (counts.factors, counts.vectors, counts.conv_neck) == (factors, vectors, neck)
+    assert counts.modules_to_save == head and counts.frozen == base - head  # PEFT's frozen original not counted
+    assert counts.total == base + factors + vectors + neck
+    dvlora.set_phase(model, "vector")
+    assert dvlora.parameter_counts(model) == counts  # by role, not by what trains now
+
+
+def test_make_lora_only_is_plain_lora_and_stays_frozen() -> None:
+    """u = v = 1 and frozen: the layer computes W x + (alpha / r) B A x, and only A and B get gradients."""
+    model = get_peft_model(TwoLinear(), DVLoraConfig(r=3, lora_alpha=6, target_modules=["lin0", "lin1"]))
+    layer = model.base_model.model.lin0
+    _rand_adapter(layer)
+    dvlora.make_lora_only(model)
+    assert dvlora.get_phase(model) == "lora"
+    assert torch.equal(layer.dvlora_u["default"], torch.ones(3)) and torch.equal(
+        layer.dvlora_v["default"], torch.ones(20)
+    )
+    x = torch.randn(5, 10)
+    a, b = layer.dvlora_A["default"], layer.dvlora_B["default"]
+    expected = x @ layer.base_layer.weight.T + layer.base_layer.bias + 2.0 * (x @ a.T) @ b.T
+    torch.testing.assert_close(layer(x), expected)
+    model(x).sum().backward()
+    assert layer.dvlora_A["default"].grad is not None and layer.dvlora_u["default"].grad is None
+
+
 # -------------------------------------------------------------------------------------- save / load
 def test_save_load_roundtrip_and_file_contents(tmp_path) -> None:
     model = get_peft_model(tiny_timm_vit(), DVLoraConfig(init_weights=False))

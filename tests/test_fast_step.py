@@ -22,9 +22,9 @@ from torch import nn
 from endodac_recipe.config import quickstart_config
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
-from endodac_recipe.optimisers import build_optimizers, fused_adamw_runs_on
-from endodac_recipe.system import build_system
-from endodac_recipe.training_checkpoint import check_resumed_config
+from endodac_recipe.training.checkpoint import check_resumed_config
+from endodac_recipe.training.optimisers import build_optimizers, fused_adamw_runs_on
+from endodac_recipe.training.system import build_system
 
 
 def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0, -1, 1)) -> TrainBatch:
@@ -46,7 +46,7 @@ def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0
 
 
 def _step(system, config, batch):
-    main_opt, flow_opt = build_optimizers(system, config)
+    main_opt, flow_opt = build_optimizers(system, config.optimisation)
     record = {}
     if system.lighting:
         system.set_stage_modes("flow")
@@ -154,11 +154,13 @@ def test_build_optimizers_are_fused_and_update_as_the_per_tensor_loop(tmp_path) 
     included, which the fused kernel needs (torch 2.14's CPU kernel silently mis-pairs elements otherwise)."""
     config = quickstart_config(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=True)
     system = build_system(config)
-    main_opt, flow_opt = build_optimizers(system, config)
+    main_opt, flow_opt = build_optimizers(system, config.optimisation)
     fused = True if fused_adamw_runs_on(torch.device("cpu")) else None  # torch < 2.4 has no CPU kernel
     assert main_opt.defaults["fused"] is fused and flow_opt.defaults["fused"] is fused
     # decided from the device the parameters will train on, not from where they are when built
-    assert all(opt.defaults["fused"] is None for opt in build_optimizers(system, config, torch.device("xla")))
+    assert all(
+        opt.defaults["fused"] is None for opt in build_optimizers(system, config.optimisation, torch.device("xla"))
+    )
     batch = _batch()
     for stage, opt in (("flow", flow_opt), ("main", main_opt)):
         params = opt.param_groups[0]["params"]
@@ -186,9 +188,9 @@ def test_decoder_lr_gives_the_four_decoders_a_group_of_their_own(tmp_path, adapt
     options = dict(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=False, adapter=adapter)
     config = quickstart_config(**options, lr=1e-5, weight_decay=0.0, warmup_steps=10)
     system = build_system(config)
-    assert len(build_optimizers(system, config)[0].param_groups) == 1
+    assert len(build_optimizers(system, config.optimisation)[0].param_groups) == 1
     config = config.with_options(decoder_lr=1e-3)
-    main_opt, _ = build_optimizers(system, config)
+    main_opt, _ = build_optimizers(system, config.optimisation)
     names = {id(p): n for n, p in system.named_parameters()}
     expected = {n for n, p in system.named_parameters() if p.requires_grad and "depth_head.conv_depth_" in n}
     assert len(main_opt.param_groups) == 2 and expected

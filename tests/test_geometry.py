@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from endodac_recipe.geometry import (
+from endodac_recipe.objective.geometry import (
     axis_angle_to_matrix,
     backproject,
     check_shape,

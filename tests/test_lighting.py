@@ -5,8 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from endodac_recipe.geometry import flow_warp
-from endodac_recipe.losses import ReprojectionTerms, main_loss, position_loss
 from endodac_recipe.models.lighting import (
     AppearanceFlowNet,
     OpticalFlowNet,
@@ -14,6 +12,8 @@ from endodac_recipe.models.lighting import (
     compute_lighting_terms_batched,
     upsample_to,
 )
+from endodac_recipe.objective.geometry import flow_warp
+from endodac_recipe.objective.losses import ReprojectionTerms, main_loss, position_loss
 
 H, W = 64, 64
 

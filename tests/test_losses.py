@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from endodac_recipe.losses import (
+from endodac_recipe.objective.losses import (
     LightingTerms,
     LossWeights,
     ReprojectionTerms,

@@ -18,7 +18,8 @@ from PIL import Image
 
 from endodac_recipe import export as export_cli
 from endodac_recipe import infer as infer_cli
-from endodac_recipe.deploy import (
+from endodac_recipe.artifacts import ExportError
+from endodac_recipe.artifacts.onnx import (
     ONNX_OPSET,
     MissingExtraError,
     OnnxDepthNet,
@@ -26,10 +27,9 @@ from endodac_recipe.deploy import (
     load_onnx_model,
     require,
 )
-from endodac_recipe.exports import ExportError
-from endodac_recipe.geometry import disp_to_depth
 from endodac_recipe.models import EncoderSpec, apply_dvlora, build_depth_net
-from endodac_recipe.trainer import train
+from endodac_recipe.objective.geometry import disp_to_depth
+from endodac_recipe.training.trainer import train
 from recipe_fixtures import tiny_config, tiny_synthetic
 
 TINY = EncoderSpec("tiny", embed_dim=32, depth=6, num_heads=2, features=8, out_channels=(8, 16, 32, 32))
@@ -96,7 +96,7 @@ def test_export_onnx_refuses_an_unmerged_model_and_a_failed_check(tmp_path: Path
         export_onnx(adapted, tmp_path / "x.onnx", input_size=FRAME, min_depth=0.1, max_depth=150.0)
     assert not (tmp_path / "x.onnx").exists()
     # a parity check that cannot pass: the file must not be left behind
-    monkeypatch.setattr("endodac_recipe.deploy.PARITY_TOLERANCE", -1.0)
+    monkeypatch.setattr("endodac_recipe.artifacts.onnx.PARITY_TOLERANCE", -1.0)
     with pytest.raises(ExportError, match="was not kept"):
         export_onnx(adapted.merge_and_unload(), tmp_path / "y.onnx", input_size=FRAME, min_depth=0.1, max_depth=150.0)
     assert not (tmp_path / "y.onnx").exists()

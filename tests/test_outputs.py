@@ -1,4 +1,4 @@
-"""Tests of endodac_recipe.outputs: round trips, independent geometry, decodable video."""
+"""Tests of endodac_recipe.inference.depth_files: round trips, independent geometry, decodable video."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from endodac_recipe.outputs import (
+from endodac_recipe.inference.depth_files import (
     DEFAULT_DEPTH_UNITS_PER_MM,
     SideBySideVideoWriter,
     choose_video_codec,

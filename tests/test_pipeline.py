@@ -12,12 +12,12 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from endodac_recipe.artifacts import ExportError, export_run, load_model
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE
-from endodac_recipe.evaluation import predict_scaled_disparity
-from endodac_recipe.exports import ExportError, export_run, load_model
-from endodac_recipe.inference import InputError, run_inference
-from endodac_recipe.outputs import load_depth_png16, read_ply
-from endodac_recipe.trainer import train
+from endodac_recipe.evaluation.evaluate import predict_scaled_disparity
+from endodac_recipe.inference.depth_files import load_depth_png16, read_ply
+from endodac_recipe.inference.predict import InputError, run_inference
+from endodac_recipe.training.trainer import train
 from recipe_fixtures import (
     CommandResult,
     constant_floor_by_hand,
@@ -156,7 +156,7 @@ def _frame(i: int) -> np.ndarray:
 
 def test_merged_file_loads_without_peft_beyond_architecture(runs: dict[str, Path], tmp_path: Path) -> None:
     import dvlora
-    from endodac_recipe.exports.layout import depth_net_from_description
+    from endodac_recipe.artifacts.layout import depth_net_from_description
 
     export = export_run(runs["a"], tmp_path / "export", merge=True)
     info = json.loads((export / "endodac_export.json").read_text())
@@ -259,7 +259,7 @@ def test_every_command_has_help(tmp_path: Path) -> None:
 def _pose_net_intrinsics_by_hand(run: Path, data: Path) -> np.ndarray:
     """Mean normalised K of the run's Pose-Intrinsics net over every training sample's pairs [f, 0]."""
     from endodac_recipe.data import build_train_dataset
-    from endodac_recipe.run import load_trained_system
+    from endodac_recipe.training.run_folder import load_trained_system
 
     system, _, _ = load_trained_system(run)
     dataset = build_train_dataset("synthetic", data, height=64, width=96, frame_ids=(0, -1, 1), augment=False)
@@ -354,8 +354,8 @@ def test_export_as_lora_loads_as_plain_peft_lora_and_predicts_the_same(
 ) -> None:
     from peft import PeftModel
 
+    from endodac_recipe.artifacts.layout import depth_net_from_description
     from endodac_recipe.cli.export import main as export_main
-    from endodac_recipe.exports.layout import depth_net_from_description
 
     refused = tmp_path / "refused"
     assert export_main(["--run", str(runs["a"]), "--output", str(refused), "--as-lora"]) == 2

@@ -10,7 +10,6 @@ import timm
 import torch
 from safetensors.torch import save_file
 
-from endodac_recipe.geometry import translation_matrix
 from endodac_recipe.models.pose_intrinsics import (
     IntrinsicsDecoder,
     PoseDecoder,
@@ -18,6 +17,7 @@ from endodac_recipe.models.pose_intrinsics import (
     build_resnet18_encoder,
     load_resnet18_weights,
 )
+from endodac_recipe.objective.geometry import translation_matrix
 
 H, W = 64, 80
 

@@ -9,7 +9,7 @@ import pytest
 
 from endodac_recipe.cli.train import build_parser, main
 from endodac_recipe.config import OPTIONS, PRESETS, TrainConfig, quickstart_config, resolve_arguments
-from endodac_recipe.config_groups import option_field
+from endodac_recipe.config.groups import option_field
 
 
 def _resolve(*argv: str) -> tuple[TrainConfig, str]:

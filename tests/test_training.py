@@ -19,11 +19,11 @@ from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint
 from endodac_recipe.cli.train import build_parser as train_parser
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, resolve_arguments
 from endodac_recipe.data.errors import DataError
-from endodac_recipe.optimisers import fused_adamw_runs_on
-from endodac_recipe.run import Run as RunFiles
-from endodac_recipe.run import load_trained_system
-from endodac_recipe.system import build_system
-from endodac_recipe.trainer import TrainingDivergedError, train
+from endodac_recipe.training.optimisers import fused_adamw_runs_on
+from endodac_recipe.training.run_folder import RunFolder as RunFiles
+from endodac_recipe.training.run_folder import load_trained_system
+from endodac_recipe.training.system import build_system
+from endodac_recipe.training.trainer import TrainingDivergedError, train
 from recipe_fixtures import (
     TINY_SYNTHETIC,
     CommandResult,
@@ -243,7 +243,7 @@ def rotating_data(tmp_path_factory) -> Path:
 
 @pytest.mark.slow  # about 2.5 minutes on 2 CPU cores
 def test_learns_on_synthetic_sequence(rotating_data: Path, tmp_path: Path) -> None:
-    from endodac_recipe.intrinsics import run_intrinsics
+    from endodac_recipe.artifacts.intrinsics import run_intrinsics
 
     data = rotating_data
     config = tiny_config(data, tmp_path / "run", max_steps=100, warmup_steps=60, lr=3e-3, lighting=False, batch_size=4)
@@ -295,7 +295,7 @@ def test_data_path_without_usable_frames(tmp_path: Path) -> None:
 
 
 def test_adapter_config_that_matches_nothing(data: Path, tmp_path: Path) -> None:
-    from endodac_recipe.system import adapt_depth_net, build_base_depth_net
+    from endodac_recipe.training.system import adapt_depth_net, build_base_depth_net
 
     config = tiny_config(data, tmp_path / "run")
     config.model.rank = 0  # past the config's own check, to reach dvlora's
@@ -597,8 +597,8 @@ def test_decoders_start_from_the_weights_files_head_and_a_resume_keeps_them(data
     pose = trained.system.pose
     assert (pose.input_order, pose.pose_scale, pose.principal_point) == ("temporal", 0.01, "bounded")
     # ... and with its export: the loaded Pose-Intrinsics net is the trained one, options included
-    from endodac_recipe.exports.reader import load_model
-    from endodac_recipe.exports.writer import export_run
+    from endodac_recipe.artifacts.reader import load_model
+    from endodac_recipe.artifacts.writer import export_run
 
     loaded = load_model(export_run(run.root, tmp_path / "export"))
     assert (loaded.pose.input_order, loaded.pose.pose_scale, loaded.pose.principal_point) == (

@@ -45,6 +45,21 @@ def storage_failures_end_cleanly(main: Callable[..., int]) -> Callable[..., int]
     return wrapper
 
 
+def deprecated_alias(new: str) -> type[argparse.Action]:
+    """An ``argparse`` action for an old flag kept for one release: it stores into the new flag's destination and
+    says, on stderr, which flag replaces it."""
+
+    class DeprecatedAlias(argparse._StoreAction):
+        def __call__(self, parser: argparse.ArgumentParser, namespace: Any, values: Any, option: Any = None) -> None:
+            print(
+                f"warning: {option} is deprecated and will be removed in the next release; use {new} (same values).",
+                file=sys.stderr,
+            )
+            super().__call__(parser, namespace, values, option)
+
+    return DeprecatedAlias
+
+
 def command_parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     """A subcommand's parser: its module docstring as the description, laid out as written."""
     return argparse.ArgumentParser(prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from endodac_recipe.cli import command_parser, storage_failures_end_cleanly
-from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS
+from endodac_recipe.config.data_kinds import DEPTH_EVAL_KINDS
 
 #: How the command is called when run as a module (``endodac evaluate`` passes its own name).
 PROG = "python -m endodac_recipe.evaluate"
@@ -37,40 +37,28 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     return parser
 
 
-def _started_from_random_weights(model: Path) -> bool:
-    """Whether the DepthNet of a run or an export was a random network rather than --weights."""
-    import json
-
-    from endodac_recipe.exports import EXPORT_JSON
-    from endodac_recipe.run import Run
-
-    if (model / EXPORT_JSON).is_file():
-        return json.loads((model / EXPORT_JSON).read_text())["base"].get("weights") is None
-    return not Run(model).read_config().model.weights
-
-
 @storage_failures_end_cleanly
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
+    from endodac_recipe.artifacts import ExportError, load_model
     from endodac_recipe.config import RANDOM_WEIGHTS_NOTE
-    from endodac_recipe.evaluation import evaluate_model
-    from endodac_recipe.exports import ExportError, load_model
-    from endodac_recipe.run import Run
-    from endodac_recipe.training_data import evaluation_data_path, evaluation_kind
+    from endodac_recipe.evaluation.evaluate import evaluate_model
+    from endodac_recipe.training.data import evaluation_data_path, evaluation_kind
+    from endodac_recipe.training.run_folder import RunFolder
 
     run = Path(args.run)
     try:
         model = load_model(run, adapter=args.adapter)
         kind, path = args.data, args.data_path
         if kind is None or path is None:
-            if not Run(run).is_run():
+            if not RunFolder(run).is_run():
                 raise ValueError(f"{run} is not a training run: pass --data and --data-path.")
-            config = Run(run).read_config()
-            kind = kind or evaluation_kind(config)
-            path = path if path is not None else evaluation_data_path(config, kind)
+            config = RunFolder(run).read_config()
+            kind = kind or evaluation_kind(config.data)
+            path = path if path is not None else evaluation_data_path(config.data, kind)
             if path is None:
                 raise ValueError(f"--data {kind}: pass --data-path.")
-        notes = (RANDOM_WEIGHTS_NOTE,) if _started_from_random_weights(run) else ()
+        notes = (RANDOM_WEIGHTS_NOTE,) if model.random_weights else ()
         report = evaluate_model(
             model,
             kind,

@@ -53,9 +53,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 @storage_failures_end_cleanly
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
-    from endodac_recipe.deploy import MissingExtraError
-    from endodac_recipe.exports import ExportError, export_run, print_sizes
-    from endodac_recipe.run import Run
+    from endodac_recipe.artifacts import ExportError, export_run, print_sizes
+    from endodac_recipe.artifacts.onnx import MissingExtraError
+    from endodac_recipe.training.run_folder import RunFolder
 
     run = Path(args.run)
     command = command_line(prog, argv)
@@ -66,7 +66,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
             adapter_name=args.adapter_name,
             merge=args.merge,
             include_base=args.include_base,
-            evaluation=Run(run).evaluation_text(),
+            evaluation=RunFolder(run).evaluation_text(),
             command=command,
             onnx=args.onnx,
             as_lora=args.as_lora,

@@ -49,9 +49,9 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 @storage_failures_end_cleanly
 def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     args = build_parser(prog).parse_args(argv)
-    from endodac_recipe.deploy import MissingExtraError, load_onnx_model
-    from endodac_recipe.exports import ExportError, load_model
-    from endodac_recipe.inference import InputError, run_inference
+    from endodac_recipe.artifacts import ExportError, load_model
+    from endodac_recipe.artifacts.onnx import MissingExtraError, load_onnx_model
+    from endodac_recipe.inference.predict import InputError, run_inference
 
     output = Path(args.output)
     if output.exists() and not output.is_dir():

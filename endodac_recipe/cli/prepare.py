@@ -7,8 +7,8 @@ Subcommands:
   speed in frames/s.
 * ``scared --raw DIR --output DIR [--splits DIR]``: convert the raw SCARED release (rgb.mp4 stacked
   stereo, scene_points and frame_data archives) and export ``gt_depths.npz`` / ``gt_poses_*.npz``.
-* ``foundation --output DIR [--encoder vits] [--steps N] [--seed S]``: build the synthetic foundation
-  model (:mod:`endodac_recipe.foundation`), the stand-in for Depth Anything's pretraining: an
+* ``foundation --output DIR [--backbone vits] [--steps N] [--seed S]``: build the synthetic foundation
+  model (:mod:`endodac_recipe.foundation.build`), the stand-in for Depth Anything's pretraining: an
   official-layout Depth Anything ``.pth`` and ResNet-18 encoder weights for ``--pose-weights``.
 """
 
@@ -20,7 +20,7 @@ import sys
 import typing
 from collections.abc import Sequence
 
-from endodac_recipe.cli import storage_failures_end_cleanly
+from endodac_recipe.cli import deprecated_alias, storage_failures_end_cleanly
 from endodac_recipe.data.errors import DataError
 from endodac_recipe.data.synthetic import (
     DEFAULT_SCENES,
@@ -103,7 +103,7 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
 
 
 def _add_foundation_parser(sub: argparse._SubParsersAction) -> None:
-    from endodac_recipe.foundation_options import FoundationConfig
+    from endodac_recipe.foundation.options import FoundationConfig
 
     fnd = sub.add_parser(
         "foundation",
@@ -124,6 +124,14 @@ def _add_foundation_parser(sub: argparse._SubParsersAction) -> None:
             default=f.default,
             help=f"{f.metadata.get('help', '')} (default %(default)s)",
         )
+    # renamed --backbone on 2026-12-22 (the name `train` uses); the old flag works for one release
+    fnd.add_argument(
+        "--encoder",
+        dest="backbone",
+        choices=typing.get_args(typing.get_type_hints(FoundationConfig)["backbone"]),
+        action=deprecated_alias("--backbone"),
+        help=argparse.SUPPRESS,
+    )
 
 
 @storage_failures_end_cleanly
@@ -174,8 +182,8 @@ def main(argv: Sequence[str] | None = None, prog: str = PROG) -> int:
 
 
 def _build_foundation(args: argparse.Namespace) -> None:
-    from endodac_recipe.foundation import build_foundation
-    from endodac_recipe.foundation_options import FoundationConfig
+    from endodac_recipe.foundation.build import build_foundation
+    from endodac_recipe.foundation.options import FoundationConfig
 
     names = [f.name for f in dataclasses.fields(FoundationConfig)]
     config = FoundationConfig(**{name: getattr(args, name) for name in names})
@@ -184,7 +192,7 @@ def _build_foundation(args: argparse.Namespace) -> None:
     print(
         f"foundation in {found.root} ({found.seconds / 60:.1f} min): zero-shot Abs Rel {zero_shot:.3f} on the "
         f"source test frames (constant floor {floor:.3f})\n"
-        f"  train with: --weights {found.weights} --version {config.version} --backbone {config.encoder} "
+        f"  train with: --weights {found.weights} --version {config.version} --backbone {config.backbone} "
         f"--pose-weights {found.pose_weights}"
     )
 

@@ -25,7 +25,7 @@ if TYPE_CHECKING:  # for type checkers and the API docs; at run time a name is i
     from .errors import DataError, DataWarning
     from .frames import FrameRecord, TrainFrameDataset
     from .hamlyn import HAMLYN_CROP_BOX, HAMLYN_DEPTH_CAP_MM, HamlynDepthEvalDataset
-    from .options import TrainDataOptions
+    from .options import SampleOptions
     from .samples import (
         SCARED_NORMALIZED_K,
         DepthEvalBatch,
@@ -95,7 +95,7 @@ _EXPORTS: dict[str, str] = {
     "HAMLYN_CROP_BOX": "hamlyn",
     "HAMLYN_DEPTH_CAP_MM": "hamlyn",
     "HamlynDepthEvalDataset": "hamlyn",
-    "TrainDataOptions": "options",
+    "SampleOptions": "options",
     "SCARED_NORMALIZED_K": "samples",
     "DepthEvalBatch": "samples",
     "DepthEvalSample": "samples",
@@ -174,7 +174,7 @@ __all__ = [
     "SyntheticScene",
     "TextureConfig",
     "TrainBatch",
-    "TrainDataOptions",
+    "SampleOptions",
     "TrainFrameDataset",
     "TrainSample",
     "TrajectoryConfig",

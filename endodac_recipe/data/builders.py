@@ -10,13 +10,13 @@ import numpy as np
 from torch import Tensor
 from torch.utils.data import Dataset
 
-from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS, POSE_EVAL_KINDS, TRAIN_KINDS
+from endodac_recipe.config.data_kinds import DEPTH_EVAL_KINDS, POSE_EVAL_KINDS, TRAIN_KINDS
 
 from .c3vd import C3VDDepthEvalDataset
 from .errors import DataError
 from .frames import TrainFrameDataset
 from .hamlyn import HamlynDepthEvalDataset
-from .options import TrainDataOptions
+from .options import SampleOptions
 from .samples import DepthEvalSample
 from .scared import ScaredDepthEvalDataset, ScaredPosePairDataset, build_scared_train_dataset
 from .video import build_folder_train_dataset, build_video_train_dataset
@@ -82,7 +82,7 @@ def build_train_dataset(
         DataError: missing or bad files, naming the file (and split line).
     """
     _check_kind(kind, TRAIN_KINDS, "training")
-    options = TrainDataOptions(
+    options = SampleOptions(
         height=height,
         width=width,
         frame_ids=frame_ids,

@@ -10,11 +10,11 @@ import numpy as np
 
 from .frames import FrameRecord, TrainFrameDataset, validate_frame_ids
 
-__all__ = ["TrainDataOptions"]
+__all__ = ["SampleOptions"]
 
 
 @dataclass(frozen=True)
-class TrainDataOptions:
+class SampleOptions:
     """The options every training data set shares (see :func:`endodac_recipe.data.build_train_dataset`).
 
     Attributes:

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from endodac_recipe.data_kinds import DATA_KINDS
+from endodac_recipe.config.data_kinds import DATA_KINDS
 
 from .errors import DataError, raise_or_warn_problems
 from .frames import FileIndex, FrameRecord, TrainFrameDataset, k_tuple
 from .images import image_size, load_rgb, pil_to_tensor, read_scene_points_depth, resize_lanczos
-from .options import TrainDataOptions
+from .options import SampleOptions
 from .samples import SCARED_NORMALIZED_K, DepthEvalSample, PosePairSample, as_normalized_K
 
 __all__ = [
@@ -250,7 +250,7 @@ def _eval_K(root: Path, line: SplitLine, from_frame_data: bool) -> np.ndarray:
 
 def build_scared_train_dataset(
     root: Path | str,
-    options: TrainDataOptions,
+    options: SampleOptions,
     *,
     split: str = "train",
     splits_dir: Path | str | None = None,

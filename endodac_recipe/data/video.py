@@ -20,7 +20,7 @@ from pathlib import Path
 from .errors import DataError, raise_or_warn_problems
 from .frames import FrameRecord, TrainFrameDataset, k_tuple
 from .images import IMAGE_EXTENSIONS, image_size
-from .options import TrainDataOptions
+from .options import SampleOptions
 from .samples import SCARED_NORMALIZED_K, as_normalized_K
 
 __all__ = [
@@ -181,9 +181,7 @@ def _sequence_records(
     return records, problems, reference, total
 
 
-def _build(
-    sequences: Sequence[tuple[str, list[Path], str]], options: TrainDataOptions, *, what: str
-) -> TrainFrameDataset:
+def _build(sequences: Sequence[tuple[str, list[Path], str]], options: SampleOptions, *, what: str) -> TrainFrameDataset:
     ids = options.checked_frame_ids()
     known = options.intrinsics is not None
     k = as_normalized_K(options.intrinsics) if known else SCARED_NORMALIZED_K
@@ -203,7 +201,7 @@ def _build(
     )
 
 
-def build_folder_train_dataset(path: Path | str, options: TrainDataOptions) -> TrainFrameDataset:
+def build_folder_train_dataset(path: Path | str, options: SampleOptions) -> TrainFrameDataset:
     """Training samples from a folder of frames (or a folder of such folders), see the module doc.
 
     ``intrinsics`` are normalised to the *uncropped* frame; a crop re-normalises them.
@@ -213,7 +211,7 @@ def build_folder_train_dataset(path: Path | str, options: TrainDataOptions) -> T
 
 
 def build_video_train_dataset(
-    path: Path | str, options: TrainDataOptions, *, cache_dir: Path | str | None = None
+    path: Path | str, options: SampleOptions, *, cache_dir: Path | str | None = None
 ) -> TrainFrameDataset:
     """Training samples from a video file, or every video file in a folder (one sequence each)."""
     path = Path(path)

@@ -106,26 +106,12 @@ class ParameterBreakdown:
 
 def parameter_breakdown(model: nn.Module) -> ParameterBreakdown:
     """Count the parameters of an :func:`apply_dvlora` model by role (independent of the current phase)."""
-    groups = {"factors": 0, "vectors": 0, "neck": 0, "decoders": 0, "frozen": 0}
-    for name, p in model.named_parameters():
-        if ".original_module." in name:
-            continue  # PEFT's frozen copy of a modules_to_save module
-        n = p.numel()
-        if ".dvlora_A." in name or ".dvlora_B." in name:
-            groups["factors"] += n
-        elif ".dvlora_u." in name or ".dvlora_v." in name:
-            groups["vectors"] += n
-        elif ".dvlora_neck." in name:
-            groups["neck"] += n
-        elif ".modules_to_save." in name:
-            groups["decoders"] += n
-        else:
-            groups["frozen"] += n
+    counts = dvlora.parameter_counts(model)
     return ParameterBreakdown(
-        dvlora_factors=groups["factors"],
-        dvlora_vectors=groups["vectors"],
-        conv_neck=groups["neck"],
-        decoders=groups["decoders"],
-        frozen=groups["frozen"],
-        total=sum(groups.values()),
+        dvlora_factors=counts.factors,
+        dvlora_vectors=counts.vectors,
+        conv_neck=counts.conv_neck,
+        decoders=counts.modules_to_save,
+        frozen=counts.frozen,
+        total=counts.total,
     )

@@ -30,12 +30,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from endodac_recipe.geometry import check_shape, flow_warp, occlusion_mask_from_flow
-from endodac_recipe.loss_terms import LightingTerms
 from endodac_recipe.models.pose_intrinsics import (
     RESNET18_CHANNELS,
     build_resnet18_encoder,
 )
+from endodac_recipe.objective.geometry import check_shape, flow_warp, occlusion_mask_from_flow
+from endodac_recipe.objective.loss_terms import LightingTerms
 
 __all__ = [
     "DECODER_CHANNELS",
@@ -207,7 +207,7 @@ class OpticalFlowNet(_PairUNet):
     def forward(self, source: Tensor, target: Tensor) -> OpticalFlowOutput:
         """Flow on the target's pixel grid pointing into the source.
 
-        Sampling ``source`` at ``p + flow(p)`` (:func:`~endodac_recipe.geometry.flow_warp`)
+        Sampling ``source`` at ``p + flow(p)`` (:func:`~endodac_recipe.objective.geometry.flow_warp`)
         aligns it with ``target``. The network input is [source, target].
 
         Args:
@@ -289,7 +289,7 @@ def compute_lighting_terms(
         occlusion_threshold: occupancy above which a pixel is visible (0.95).
 
     Returns:
-        :class:`~endodac_recipe.loss_terms.LightingTerms`.
+        :class:`~endodac_recipe.objective.loss_terms.LightingTerms`.
     """
     b, _, h, w = check_shape(target, "target", ("B", 3, "H", "W"))
     check_shape(source, "source", (b, 3, h, w))
@@ -345,10 +345,11 @@ def compute_lighting_terms_batched(
         sources: N tensors (B, 3, H, W), the un-augmented source frames; sources_aug augmented.
         train_position: True in the flow stage (the optical flow gets gradients, the appearance flow
             none); False in the main stage (the reverse).
-        channels_last: run the convolutions on channels-last inputs (see :class:`~endodac_recipe.system.EndoDACSystem`).
+        channels_last: run the convolutions on channels-last inputs (see
+            :class:`~endodac_recipe.training.system.EndoDACSystem`).
 
     Returns:
-        One :class:`~endodac_recipe.loss_terms.LightingTerms` per source frame.
+        One :class:`~endodac_recipe.objective.loss_terms.LightingTerms` per source frame.
     """
     from endodac_recipe.models.batching import GroupedBatchNorm, apply_running_stats
 

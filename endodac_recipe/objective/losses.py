@@ -26,8 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from endodac_recipe.geometry import check_shape, full_precision
-from endodac_recipe.loss_terms import (
+from endodac_recipe.objective.geometry import check_shape, full_precision
+from endodac_recipe.objective.loss_terms import (
     LightingTerms,
     LossWeights,
     MainLossBreakdown,

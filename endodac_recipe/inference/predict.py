@@ -2,7 +2,7 @@
 
 Depth is the model's own scale (self-supervised monocular depth is known up to scale): the inverse of
 the scaled disparity, in the units the model was trained in (mm-like for SCARED-style data). Written
-as 16-bit PNG (``depth_units_per_mm`` stored in the file, see :mod:`endodac_recipe.outputs`) or NPY.
+as 16-bit PNG (``depth_units_per_mm`` stored in the file, see :mod:`endodac_recipe.inference.depth_files`) or NPY.
 """
 
 from __future__ import annotations
@@ -17,10 +17,9 @@ import torch
 from PIL import Image
 from tqdm.auto import tqdm
 
-from endodac_recipe.evaluation import predict_scaled_disparity
-from endodac_recipe.loaded_model import LoadedModel
-from endodac_recipe.metrics import resize_bilinear
-from endodac_recipe.outputs import (
+from endodac_recipe.artifacts.loaded_model import LoadedModel
+from endodac_recipe.evaluation.evaluate import predict_scaled_disparity
+from endodac_recipe.inference.depth_files import (
     SideBySideVideoWriter,
     depth_to_points,
     save_depth_npy,
@@ -28,6 +27,7 @@ from endodac_recipe.outputs import (
     save_depth_preview,
     write_ply,
 )
+from endodac_recipe.metrics import resize_bilinear
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm")

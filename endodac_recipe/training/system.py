@@ -23,18 +23,6 @@ from torch import Tensor, nn
 import dvlora
 from endodac_recipe.config import TrainConfig
 from endodac_recipe.data.samples import TrainBatch
-from endodac_recipe.geometry import disp_to_depth, warp_image
-from endodac_recipe.losses import (
-    AppearanceFlowLoss,
-    LightingTerms,
-    LossWeights,
-    MainLossBreakdown,
-    PositionLossBreakdown,
-    ReprojectionTerms,
-    main_loss,
-    main_loss_without_lighting,
-    position_loss,
-)
 from endodac_recipe.models import (
     DepthNet,
     apply_dvlora,
@@ -50,6 +38,18 @@ from endodac_recipe.models.lighting import (
     upsample_to,
 )
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
+from endodac_recipe.objective.geometry import disp_to_depth, warp_image
+from endodac_recipe.objective.losses import (
+    AppearanceFlowLoss,
+    LightingTerms,
+    LossWeights,
+    MainLossBreakdown,
+    PositionLossBreakdown,
+    ReprojectionTerms,
+    main_loss,
+    main_loss_without_lighting,
+    position_loss,
+)
 
 Stage = Literal["flow", "main"]
 NUM_SCALES = 4
@@ -159,7 +159,7 @@ class EndoDACSystem(nn.Module):
         #: False holds the appearance flow at zero (R = I_0; the transform network gets no gradient): the
         #: trainer sets it from ``--appearance-flow-start``.
         self.appearance_flow_on = True
-        #: What the appearance flow learns from (:data:`~endodac_recipe.losses.AppearanceFlowLoss`).
+        #: What the appearance flow learns from (:data:`~endodac_recipe.objective.losses.AppearanceFlowLoss`).
         self.appearance_flow_loss: AppearanceFlowLoss = appearance_flow_loss
         self.learn_intrinsics = learn_intrinsics
         self.weights = weights
@@ -351,13 +351,7 @@ def adapt_depth_net(net: DepthNet, config: TrainConfig) -> nn.Module:
         ),
     )
     if config.model.adapter == "lora":
-        with torch.no_grad():
-            for module in model.modules():
-                if isinstance(module, dvlora.DVLoraLayer):
-                    for name in ("dvlora_u", "dvlora_v"):
-                        for param in getattr(module, name).values():
-                            param.fill_(1.0)
-        dvlora.set_phase(model, "lora")
+        dvlora.make_lora_only(model)
     return model
 
 

@@ -22,6 +22,8 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
+from endodac_recipe.artifacts.loaded_model import LoadedModel
+from endodac_recipe.config.data_kinds import DEPTH_EVAL_KINDS, POSE_EVAL_KINDS, SCARED_INTRINSICS, data_kind
 from endodac_recipe.data import (
     build_depth_eval_dataset,
     build_pose_eval_dataset,
@@ -29,9 +31,6 @@ from endodac_recipe.data import (
     collate_pose_pairs,
 )
 from endodac_recipe.data.errors import DataError
-from endodac_recipe.data_kinds import DEPTH_EVAL_KINDS, POSE_EVAL_KINDS, SCARED_INTRINSICS, data_kind
-from endodac_recipe.geometry import disp_to_depth
-from endodac_recipe.loaded_model import LoadedModel
 from endodac_recipe.metrics import (
     DepthEvaluation,
     DepthProtocol,
@@ -45,14 +44,16 @@ from endodac_recipe.metrics import (
     summarise_intrinsics,
     write_report,
 )
+from endodac_recipe.objective.geometry import disp_to_depth
 
-#: The kinds with depth / pose ground truth (the registry: :mod:`endodac_recipe.data_kinds`).
+#: The kinds with depth / pose ground truth (the registry: :mod:`endodac_recipe.config.data_kinds`).
 DEPTH_EVAL_DATA, POSE_EVAL_DATA = DEPTH_EVAL_KINDS, POSE_EVAL_KINDS
 
 
 @dataclass
-class EvaluationReport:
-    """Results plus where they were written."""
+class SavedEvaluation:
+    """An evaluation saved: its results (:class:`~endodac_recipe.metrics.EvaluationResults`), the files they were
+    written to, and their Markdown."""
 
     results: EvaluationResults
     json_path: Path
@@ -134,7 +135,7 @@ def evaluate_model(
     meta: Optional[dict[str, str]] = None,
     notes: Sequence[str] = (),
     quiet: bool = False,
-) -> EvaluationReport:
+) -> SavedEvaluation:
     """Every evaluation the data supports; writes ``metrics.json`` and ``metrics.md`` into ``output_dir``.
 
     The depth row comes with the constant-depth floor on the same frames; ``notes`` are sentences the
@@ -169,6 +170,6 @@ def evaluate_model(
     out.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out / "metrics.json", out / "metrics.md"
     write_report(json_path, md_path, results)
-    return EvaluationReport(
+    return SavedEvaluation(
         results=results, json_path=json_path, markdown_path=md_path, markdown=format_markdown(results)
     )

@@ -31,10 +31,10 @@ def run_intrinsics(
     Returns:
         The four values, or None (with a warning) when the training data cannot be read here.
     """
-    from endodac_recipe.training_data import build_training_data, resolve_data_path
+    from endodac_recipe.training.data import build_training_data, resolve_data_path
 
     try:
-        dataset = build_training_data(config, resolve_data_path(config), augment=False)
+        dataset = build_training_data(config, resolve_data_path(config.data), augment=False)
     except (FileNotFoundError, ValueError) as error:  # DataError is a ValueError
         warnings.warn(f"no learned intrinsics: the run's training data cannot be read here ({error})", stacklevel=2)
         return None

@@ -1,7 +1,7 @@
 """The handle every consumer of a trained model uses: evaluation, inference, export and ONNX deployment.
 
-A :class:`LoadedModel` comes from an export folder (:func:`endodac_recipe.exports.load_export`), a run folder
-(:func:`endodac_recipe.exports.load_model`) or the networks of a run still in memory (:func:`model_of_run`).
+A :class:`LoadedModel` comes from an export folder (:func:`endodac_recipe.artifacts.load_export`), a run folder
+(:func:`endodac_recipe.artifacts.load_model`) or the networks of a run still in memory (:func:`model_of_run`).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Callable, Optional
 import peft
 from torch import nn
 
+from endodac_recipe.artifacts.intrinsics import run_intrinsics
 from endodac_recipe.config import TrainConfig
-from endodac_recipe.intrinsics import run_intrinsics
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
 
 
@@ -35,6 +35,7 @@ class LoadedModel:
         intrinsics: learned normalised (fx, fy, cx, cy), or None.
         adapter: the active adapter name; adapters: all names available.
         source: where it was loaded from.
+        random_weights: the DepthNet started from a random network, not from pre-trained weights (reports say so).
     """
 
     depth: nn.Module
@@ -46,6 +47,7 @@ class LoadedModel:
     adapter: str
     adapters: list[str]
     source: Path
+    random_weights: bool = False
     _switch: Optional[Callable[[str], "LoadedModel"]] = field(default=None, repr=False)
 
     def set_adapter(self, name: str) -> None:
@@ -77,4 +79,5 @@ def model_of_run(system: nn.Module, config: TrainConfig, run_dir: Path) -> Loade
         adapter="default",
         adapters=["default"],
         source=Path(run_dir),
+        random_weights=not config.model.weights,
     )

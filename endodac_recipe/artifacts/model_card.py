@@ -7,6 +7,7 @@ from typing import Any, Optional
 
 import yaml
 
+from endodac_recipe.artifacts.onnx import onnx_card_section
 from endodac_recipe.config import TrainConfig
 
 
@@ -54,14 +55,12 @@ def model_card(info: dict[str, Any], config: TrainConfig, evaluation: Optional[s
         "## Load",
         "",
         "```python",
-        "from endodac_recipe.exports import load_model",
+        "from endodac_recipe.artifacts import load_model",
         "model = load_model('path/to/this/folder', adapter='default')",
         "disparity = model.depth(images, mode='multiscale').disparities[0]",
         "```",
         "",
     ]
     if info.get("onnx"):
-        from endodac_recipe.deploy import onnx_card_section
-
         lines += onnx_card_section(info["onnx"])
     return "\n".join(lines)

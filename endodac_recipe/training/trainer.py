@@ -10,7 +10,7 @@ global batch is split across processes, so N processes see the same batches as o
 
 The run's state (step, epoch, position in the epoch, optimisers, schedulers, phase schedule) lives on the
 :class:`Trainer`; :meth:`Trainer.restore` puts a checkpoint back, :meth:`Trainer.checkpoint` writes one
-(:mod:`endodac_recipe.training_checkpoint`), :meth:`Trainer.log` writes TensorBoard. Data order and
+(:mod:`endodac_recipe.training.checkpoint`), :meth:`Trainer.log` writes TensorBoard. Data order and
 augmentation are functions of (seed, epoch, index), so a resumed run continues the same sequence of batches.
 """
 
@@ -37,10 +37,7 @@ from endodac_recipe.data import collate_train
 from endodac_recipe.data.samples import TrainBatch
 from endodac_recipe.models import DepthNet, warm_start_decoders
 from endodac_recipe.models.batching import synchronise_batch_norms
-from endodac_recipe.optimisers import build_optimizers, load_optimizer_state
-from endodac_recipe.run import Run, TrainedRun
-from endodac_recipe.system import EndoDACSystem, StageOutput, build_base_depth_net, build_system
-from endodac_recipe.training_checkpoint import (
+from endodac_recipe.training.checkpoint import (
     CHECKPOINT_FORMAT,
     check_resumed_config,
     ever_trainable,
@@ -50,7 +47,10 @@ from endodac_recipe.training_checkpoint import (
     set_rng_state,
     trainable_state,
 )
-from endodac_recipe.training_data import EpochSampler, build_training_data, resolve_data_path
+from endodac_recipe.training.data import EpochSampler, build_training_data, resolve_data_path
+from endodac_recipe.training.optimisers import build_optimizers, load_optimizer_state
+from endodac_recipe.training.run_folder import RunFolder, TrainedRun
+from endodac_recipe.training.system import EndoDACSystem, StageOutput, build_base_depth_net, build_system
 
 #: Training frames the decoder warm start measures the head's output on.
 CALIBRATION_FRAMES = 64
@@ -75,12 +75,12 @@ class TrainResult:
     seconds: float
     system: EndoDACSystem
     #: Per step of this invocation: the photometric (reprojection) loss, and |t| / median depth of the
-    #: predicted motion (:attr:`~endodac_recipe.system.StageOutput.motion`).
+    #: predicted motion (:attr:`~endodac_recipe.training.system.StageOutput.motion`).
     curves: dict[str, list[float]] = field(default_factory=dict)
 
     def trained(self, config: TrainConfig) -> TrainedRun:
-        """The networks in memory as a :class:`~endodac_recipe.run.TrainedRun` (for evaluation and export)."""
-        return TrainedRun(Run(self.run_dir), self.system, config, self.steps)
+        """The networks in memory as a :class:`~endodac_recipe.training.run_folder.TrainedRun` (to evaluate, export)."""
+        return TrainedRun(RunFolder(self.run_dir), self.system, config, self.steps)
 
 
 def calibration_frames(dataset: torch.utils.data.Dataset, count: int = CALIBRATION_FRAMES) -> torch.Tensor:
@@ -95,7 +95,7 @@ def calibration_frames(dataset: torch.utils.data.Dataset, count: int = CALIBRATI
 
 
 def prepare_run(
-    config: TrainConfig, run: Run, accelerator: Accelerator, dataset: Optional[torch.utils.data.Dataset] = None
+    config: TrainConfig, run: RunFolder, accelerator: Accelerator, dataset: Optional[torch.utils.data.Dataset] = None
 ) -> tuple[DepthNet, Optional[dict]]:
     """Check the run folder, then create it and save the config and the base weights.
 
@@ -146,7 +146,7 @@ class Trainer:
 
     def __init__(self, config: TrainConfig, *, quiet: bool = False) -> None:
         self.started = time.perf_counter()
-        self.config, self.run = config, Run(Path(config.run.output_dir))
+        self.config, self.run = config, RunFolder(Path(config.run.output_dir))
         self.accelerator = Accelerator(
             mixed_precision=config.optimisation.mixed_precision,
             # accelerate 1.x ignores Accelerator(split_batches=...): only the data loader configuration splits.
@@ -154,15 +154,15 @@ class Trainer:
             kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
         )
         # The main process generates the synthetic default first; the others then find it.
-        data_path = resolve_data_path(config) if self.accelerator.is_main_process else None
+        data_path = resolve_data_path(config.data) if self.accelerator.is_main_process else None
         self.accelerator.wait_for_everyone()
-        self.dataset = build_training_data(config, data_path or resolve_data_path(config))
+        self.dataset = build_training_data(config, data_path or resolve_data_path(config.data))
         base, saved = prepare_run(config, self.run, self.accelerator, self.dataset)
         self.system = build_system(config, base, device=self.accelerator.device)
         if self.accelerator.num_processes > 1:  # N processes with one global batch normalise like one process
             synchronise_batch_norms(self.system)
         self.trainable = set(ever_trainable(self.system))
-        self.main_opt, self.flow_opt = build_optimizers(self.system, config, self.accelerator.device)
+        self.main_opt, self.flow_opt = build_optimizers(self.system, config.optimisation, self.accelerator.device)
         self.loader = DataLoader(
             self.dataset,
             batch_size=config.optimisation.batch_size,

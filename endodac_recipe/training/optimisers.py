@@ -1,7 +1,7 @@
 """The optimisers of a training run (paper §3.1: two AdamW): their parameter groups, kernel and resumed state.
 
 :func:`build_optimizers` builds the main and the optical-flow optimiser for an
-:class:`~endodac_recipe.system.EndoDACSystem`; :func:`load_optimizer_state` puts a checkpoint's state back.
+:class:`~endodac_recipe.training.system.EndoDACSystem`; :func:`load_optimizer_state` puts a checkpoint's state back.
 """
 
 from __future__ import annotations
@@ -10,12 +10,12 @@ from typing import Any, Optional
 
 import torch
 
-from endodac_recipe.config import TrainConfig
+from endodac_recipe.config import OptimisationOptions
 from endodac_recipe.models import DECODER_MODULES
-from endodac_recipe.system import EndoDACSystem
+from endodac_recipe.training.system import EndoDACSystem
 
 
-def build_optimizers(system: EndoDACSystem, config: TrainConfig, device: Optional[torch.device] = None):
+def build_optimizers(system: EndoDACSystem, optimisation: OptimisationOptions, device: Optional[torch.device] = None):
     """The paper's two AdamW optimisers: flow network; everything else that trains.
 
     Built over every adapter tensor before the DV-LoRA phase is set (the rule in ``dvlora.phase``), so
@@ -34,18 +34,18 @@ def build_optimizers(system: EndoDACSystem, config: TrainConfig, device: Optiona
     main_params = [p for p in system.parameters() if p.requires_grad and id(p) not in flow_ids]
     fused = fused_adamw_runs_on(device if device is not None else next(system.parameters()).device)
     # fused=None, not False, where it does not run: torch then picks its default (foreach on CUDA).
-    options = dict(weight_decay=config.optimisation.weight_decay, fused=fused or None)
+    options = dict(weight_decay=optimisation.weight_decay, fused=fused or None)
     groups: list[dict[str, Any]] = [{"params": main_params}]
-    if config.optimisation.decoder_lr > 0:
+    if optimisation.decoder_lr > 0:
         # A second group only when asked: checkpoints written without the option hold one group, and resume
         # refuses a changed --decoder-lr (check_resumed_config), so a run's group count never changes.
         decoder_ids = {id(p) for p in decoder_parameters(system)}
         groups = [
             {"params": [p for p in main_params if id(p) not in decoder_ids]},
-            {"params": [p for p in main_params if id(p) in decoder_ids], "lr": config.optimisation.decoder_lr},
+            {"params": [p for p in main_params if id(p) in decoder_ids], "lr": optimisation.decoder_lr},
         ]
-    main = torch.optim.AdamW(groups, lr=config.optimisation.lr, **options)
-    flow = torch.optim.AdamW(flow_params, lr=config.optimisation.flow_lr, **options) if flow_params else None
+    main = torch.optim.AdamW(groups, lr=optimisation.lr, **options)
+    flow = torch.optim.AdamW(flow_params, lr=optimisation.flow_lr, **options) if flow_params else None
     return main, flow
 
 

@@ -7,7 +7,7 @@ builds the next best thing on the machine itself:
 1. a *source domain* of synthetic endoscopy with exact depth (several scene styles, textures and
    lighting, one camera; :func:`endodac_recipe.data.synthetic_domain` ``("source")``);
 2. a DepthNet ViT and Depth Anything's own DPT head (``mode="zero_shot"``) trained on it with Depth
-   Anything's affine-invariant disparity loss (:mod:`endodac_recipe.relative_depth`), written in the
+   Anything's affine-invariant disparity loss (:mod:`endodac_recipe.objective.relative_depth`), written in the
    official Depth Anything ``.pth`` layout (``pretrained.*`` + ``depth_head.*``), so that
    ``--weights DIR/depth_anything_vits14.pth --version v1`` loads it strictly through
    :func:`endodac_recipe.models.load_depth_anything`, as a released file;
@@ -38,7 +38,7 @@ from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint, save_s
 from endodac_recipe.data import SyntheticConfig, ensure_synthetic_dataset
 from endodac_recipe.data.scared import ScaredDepthEvalDataset, ScaredPosePairDataset, write_split_file
 from endodac_recipe.data.synthetic import sequence_layout
-from endodac_recipe.foundation_options import (
+from endodac_recipe.foundation.options import (
     FOUNDATION_FORMAT,
     MANIFEST_NAME,
     POSE_WEIGHTS_NAME,
@@ -49,7 +49,7 @@ from endodac_recipe.metrics import DepthEvaluation, DepthProtocol, DepthSummary
 from endodac_recipe.models import build_depth_net, depth_anything_state_dict
 from endodac_recipe.models.depth_net import DepthNet
 from endodac_recipe.models.pose_intrinsics import POSE_SCALE, PoseIntrinsicsNet
-from endodac_recipe.relative_depth import affine_invariant_loss, depth_to_disparity
+from endodac_recipe.objective.relative_depth import affine_invariant_loss, depth_to_disparity
 
 
 @dataclass(frozen=True)
@@ -175,7 +175,7 @@ def train_depth_foundation(config: FoundationConfig, source: Path, state_dir: Pa
     images, depths = _load_depth_split(source, "train", config.height, config.width, progress)
     disparity, valid = depth_to_disparity(depths)
     torch.manual_seed(config.seed)
-    net = build_depth_net(config.encoder, config.version, vit_size=config.vit_size)
+    net = build_depth_net(config.backbone, config.version, vit_size=config.vit_size)
     for decoder in net.depth_head.decoders():  # EndoDAC's decoders are not part of Depth Anything
         decoder.requires_grad_(False)
 
@@ -272,7 +272,7 @@ def zero_shot_summaries(
     """Zero-shot depth metrics on ``split`` of a synthetic data set, under both protocols, and the floor.
 
     The head's output is an affine-invariant disparity, so its own protocol aligns scale and shift in
-    disparity (:func:`~endodac_recipe.relative_depth.align_disparity_to_depth`); EndoDAC's Table 1
+    disparity (:func:`~endodac_recipe.objective.relative_depth.align_disparity_to_depth`); EndoDAC's Table 1
     median-scales every row, which leaves the shift in (a constant offset of the disparity distorts the
     inverted depth). Both are reported; the aligned one is the zero-shot row's (the favourable choice).
     """
@@ -323,7 +323,7 @@ def read_foundation(root: Path | str) -> Optional[Foundation]:
     data = json.loads(manifest.read_text())
     if data.get("format") != FOUNDATION_FORMAT:
         return None
-    config = FoundationConfig(**data["config"])
+    config = FoundationConfig.from_dict(data["config"])
     if data.get("source_config") != config.source_config().to_dict():
         raise FileExistsError(
             f"{root} holds a foundation trained on another source domain (the synthetic generator changed since); "
@@ -368,7 +368,7 @@ def build_foundation(
     state_dir = root / "state"
     net = train_depth_foundation(config, source, state_dir, progress)
     weights = save_checkpoint(
-        root / depth_anything_file_name(config.encoder, config.version), depth_anything_state_dict(net)
+        root / depth_anything_file_name(config.backbone, config.version), depth_anything_state_dict(net)
     )
     pose_weights = root / POSE_WEIGHTS_NAME
     encoder = train_pose_encoder(config, source, state_dir, progress)

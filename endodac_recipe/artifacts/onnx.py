@@ -31,13 +31,13 @@ import peft
 import torch
 from torch import nn
 
+from endodac_recipe.artifacts.layout import EXPORT_JSON, read_export_json
+from endodac_recipe.artifacts.loaded_model import ExportError, LoadedModel
+from endodac_recipe.artifacts.reader import load_pose
 from endodac_recipe.config import TrainConfig
-from endodac_recipe.exports.layout import EXPORT_JSON, read_export_json
-from endodac_recipe.exports.reader import load_pose
-from endodac_recipe.geometry import disp_to_depth
-from endodac_recipe.loaded_model import ExportError, LoadedModel
 from endodac_recipe.models import DepthNet, MultiScaleOutput, dinov2_interpolate_pos_embed
 from endodac_recipe.models.depth_net import PATCH_SIZE
+from endodac_recipe.objective.geometry import disp_to_depth
 
 DEPLOY_EXTRA = "deploy"
 #: Opset 17 has LayerNormalization as one operator and is read by every current runtime (TensorRT 8.6+).
@@ -329,6 +329,7 @@ def load_onnx_model(
         adapter=adapter,
         adapters=[adapter],
         source=folder,
+        random_weights=info["base"].get("weights") is None,
     )
 
 

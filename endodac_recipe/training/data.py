@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch.utils.data import Sampler
 
-from endodac_recipe.config import TrainConfig
+from endodac_recipe.config import DataOptions, TrainConfig
 from endodac_recipe.data import build_train_dataset, ensure_synthetic_dataset
 from endodac_recipe.data.frames import TrainFrameDataset
 
@@ -31,20 +31,20 @@ class EpochSampler(Sampler[int]):
         return self.size
 
 
-def resolve_data_path(config: TrainConfig) -> Path:
+def resolve_data_path(data: DataOptions) -> Path:
     """The training data root; the synthetic default is generated on first use."""
-    if config.data.kind == "synthetic":
+    if data.kind == "synthetic":
         from endodac_recipe.data.synthetic import MARKER, SyntheticConfig
 
-        root = Path(config.data.data_path) if config.data.data_path else None
-        if root is not None and not config.data.synthetic_frames and (root / MARKER).is_file():
+        root = Path(data.data_path) if data.data_path else None
+        if root is not None and not data.synthetic_frames and (root / MARKER).is_file():
             return root  # a complete synthetic data set, whatever its generator config
-        synthetic = SyntheticConfig(num_frames=config.data.synthetic_frames) if config.data.synthetic_frames else None
+        synthetic = SyntheticConfig(num_frames=data.synthetic_frames) if data.synthetic_frames else None
         # Without --data-path every generator config has its own cache folder (synthetic_cache_root).
         return ensure_synthetic_dataset(root, synthetic)
-    if not config.data.data_path:
-        raise ValueError(f"--data {config.data.kind} needs --data-path (the data root, video file or frame folder).")
-    path = Path(config.data.data_path)
+    if not data.data_path:
+        raise ValueError(f"--data {data.kind} needs --data-path (the data root, video file or frame folder).")
+    path = Path(data.data_path)
     if not path.exists():
         raise FileNotFoundError(f"--data-path {path} does not exist.")
     return path
@@ -80,18 +80,18 @@ def build_training_data(config: TrainConfig, data_path: Path, augment: bool = Tr
     return dataset
 
 
-def evaluation_kind(config: TrainConfig) -> str:
+def evaluation_kind(data: DataOptions) -> str:
     """The data a run is evaluated on by default: ``--eval-data``, else its training data."""
-    return config.data.eval_data or config.data.kind
+    return data.eval_data or data.kind
 
 
-def evaluation_data_path(config: TrainConfig, kind: str) -> Optional[Path]:
+def evaluation_data_path(data: DataOptions, kind: str) -> Optional[Path]:
     """Where the run's ``kind`` data is: ``--eval-data-path`` for its evaluation data, its training data's root.
 
     None when the run does not say (another kind than it trained or was set to evaluate on).
     """
-    if config.data.eval_data_path and kind == evaluation_kind(config):
-        return Path(config.data.eval_data_path)
-    if kind == config.data.kind:
-        return resolve_data_path(config)
+    if data.eval_data_path and kind == evaluation_kind(data):
+        return Path(data.eval_data_path)
+    if kind == data.kind:
+        return resolve_data_path(data)
     return None

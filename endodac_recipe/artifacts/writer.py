@@ -1,4 +1,4 @@
-"""Writing an export folder from a trained run (the layout: :mod:`endodac_recipe.exports.layout`)."""
+"""Writing an export folder from a trained run (the layout: :mod:`endodac_recipe.artifacts.layout`)."""
 
 from __future__ import annotations
 
@@ -12,20 +12,21 @@ import peft
 from torch import nn
 
 import dvlora
-from endodac_recipe.atomic_files import save_safetensors, write_text_atomic
-from endodac_recipe.config import TrainConfig
-from endodac_recipe.exports.layout import (
+from endodac_recipe.artifacts.intrinsics import run_intrinsics
+from endodac_recipe.artifacts.layout import (
     EXPORT_FORMAT,
     EXPORT_JSON,
     depth_net_description,
     read_export_json,
     weights_digest,
 )
-from endodac_recipe.exports.model_card import model_card
-from endodac_recipe.intrinsics import run_intrinsics
-from endodac_recipe.loaded_model import ExportError
+from endodac_recipe.artifacts.loaded_model import ExportError
+from endodac_recipe.artifacts.model_card import model_card
+from endodac_recipe.artifacts.onnx import export_adapter_onnx, require_extra
+from endodac_recipe.atomic_files import save_safetensors, write_text_atomic
+from endodac_recipe.config import ModelOptions
 from endodac_recipe.models import DepthNet, load_depth_anything
-from endodac_recipe.run import Run, TrainedRun
+from endodac_recipe.training.run_folder import RunFolder, TrainedRun
 
 
 def export_run(
@@ -40,13 +41,13 @@ def export_run(
     onnx: bool = False,
     as_lora: bool = False,
 ) -> Path:
-    """Export a training run (layout: :mod:`endodac_recipe.exports.layout`). Returns the export folder.
+    """Export a training run (layout: :mod:`endodac_recipe.artifacts.layout`). Returns the export folder.
 
     Args:
-        run: a run folder (its last checkpoint is loaded), or a :class:`~endodac_recipe.run.TrainedRun` whose
-            networks are in memory (right after training).
+        run: a run folder (its last checkpoint is loaded), or a
+            :class:`~endodac_recipe.training.run_folder.TrainedRun` whose networks are in memory (right after training).
         evaluation: the run's evaluation (Markdown) for the model card.
-        onnx: (implies ``merge``) also write ``onnx/<name>/depth_net.onnx`` (see :mod:`endodac_recipe.deploy`).
+        onnx: (implies ``merge``) also write ``onnx/<name>/depth_net.onnx`` (see :mod:`endodac_recipe.artifacts.onnx`).
         as_lora: also write ``adapters/<name>/lora/``: the DepthNet adapter as a plain PEFT LoRA adapter with its
             decoders (``dvlora.save_as_lora``, exact), which loads where dvlora is not installed. Needs a run
             without ConvNeck (``--conv-neck off``).
@@ -58,14 +59,12 @@ def export_run(
         ExportError: ``as_lora=True`` for a run with ConvNeck blocks or a fully fine-tuned DepthNet.
     """
     if onnx:
-        from endodac_recipe.deploy import require_extra
-
         require_extra()  # before any file is written
         merge = True
-    trained = run if isinstance(run, TrainedRun) else Run(Path(run)).load()[0]
+    trained = run if isinstance(run, TrainedRun) else RunFolder(Path(run)).load()[0]
     system, config = trained.system, trained.config
     if as_lora:
-        _check_lora_export(system.depth, config)  # before any file is written
+        _check_lora_export(system.depth, config.model)  # before any file is written
     out = Path(output_dir)
     out.mkdir(parents=True, exist_ok=True)
     info = _folder_info(trained, out, adapter_name, include_base)
@@ -79,19 +78,17 @@ def export_run(
         save_safetensors(path, merged.state_dict(), metadata={"format": "endodac-merged-depthnet"})
         info["merged"][adapter_name] = {
             "path": f"merged/{adapter_name}.safetensors",
-            "conv_neck": _neck_description(system.depth, config),
+            "conv_neck": _neck_description(system.depth, config.model),
         }
     if onnx:
-        from endodac_recipe.deploy import export_adapter_onnx
-
         info["onnx"][adapter_name] = export_adapter_onnx(merged, out, adapter_name, config, trained.run.root)
     write_text_atomic(out / EXPORT_JSON, json.dumps(info, indent=2))
     write_text_atomic(out / "README.md", model_card(info, config, evaluation, command))
     return out
 
 
-def _check_lora_export(depth: nn.Module, config: TrainConfig) -> None:
-    if config.model.adapter == "full":
+def _check_lora_export(depth: nn.Module, model: ModelOptions) -> None:
+    if model.adapter == "full":
         raise ExportError("--as-lora exports an adapter as LoRA, but this run fine-tuned the whole DepthNet.")
     try:
         dvlora.check_lora_convertible(depth)
@@ -103,7 +100,7 @@ def _folder_info(trained: TrainedRun, out: Path, adapter_name: str, include_base
     """``endodac_export.json`` before this adapter: the folder's own, checked to share this run's frozen DepthNet."""
     config = trained.config
     description = depth_net_description(_base_of(trained.system.depth))
-    digest = _base_identity(trained.run, config)
+    digest = _base_identity(trained.run, config.model)
     existing = read_export_json(out) if (out / EXPORT_JSON).is_file() else None
     if existing is not None:
         if existing["depth_net"] != description or existing["base"].get("sha256") != digest:
@@ -116,7 +113,7 @@ def _folder_info(trained: TrainedRun, out: Path, adapter_name: str, include_base
     info: dict[str, Any] = {
         "format": EXPORT_FORMAT,
         "depth_net": description,
-        "base": _export_base(trained.run, config, out, include_base, digest),
+        "base": _export_base(trained.run, config.model, out, include_base, digest),
         "input_size": [config.data.height, config.data.width],
         "min_depth": config.model.min_depth,
         "max_depth": config.model.max_depth,
@@ -179,12 +176,12 @@ def _base_of(depth: nn.Module) -> DepthNet:
     return net
 
 
-def _base_identity(run: Run, config: TrainConfig) -> str:
+def _base_identity(run: RunFolder, model: ModelOptions) -> str:
     """What identifies the frozen DepthNet of a run: the digest of its saved random base or of its weights."""
-    return weights_digest(run.base_weights if run.base_weights.is_file() else Path(config.model.weights))
+    return weights_digest(run.base_weights if run.base_weights.is_file() else Path(model.weights))
 
 
-def _export_base(run: Run, config: TrainConfig, out: Path, include_base: bool, digest: str) -> dict[str, Any]:
+def _export_base(run: RunFolder, model: ModelOptions, out: Path, include_base: bool, digest: str) -> dict[str, Any]:
     """Write (or refer to) the frozen DepthNet; an existing export's base was checked to be the same one."""
     target = out / "base" / "depth_net.safetensors"
     if run.base_weights.is_file():
@@ -192,24 +189,22 @@ def _export_base(run: Run, config: TrainConfig, out: Path, include_base: bool, d
             target.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(run.base_weights, target)
         return {"file": "base/depth_net.safetensors", "sha256": digest, "weights": None}
-    weights = Path(config.model.weights)
+    weights = Path(model.weights)
     if include_base:
         if not target.exists():
-            net = load_depth_anything(
-                weights, version=config.model.version, vit_size=(config.model.vit_height, config.model.vit_width)
-            )
+            net = load_depth_anything(weights, version=model.version, vit_size=(model.vit_height, model.vit_width))
             save_safetensors(target, net.state_dict())
         return {
             "file": "base/depth_net.safetensors",
             "sha256": digest,
             "weights": str(weights),
-            "version": config.model.version,
+            "version": model.version,
         }
-    return {"file": None, "sha256": digest, "weights": str(weights.resolve()), "version": config.model.version}
+    return {"file": None, "sha256": digest, "weights": str(weights.resolve()), "version": model.version}
 
 
-def _neck_description(depth: nn.Module, config: TrainConfig) -> Optional[dict[str, Any]]:
-    if config.model.adapter == "full" or not isinstance(depth, peft.PeftModel):
+def _neck_description(depth: nn.Module, model: ModelOptions) -> Optional[dict[str, Any]]:
+    if model.adapter == "full" or not isinstance(depth, peft.PeftModel):
         return None
     cfg = depth.resolved_config("default")  # conv_neck_layers=None in the config means "this model's default"
     return {

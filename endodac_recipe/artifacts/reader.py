@@ -1,4 +1,4 @@
-"""Loading a :class:`~endodac_recipe.loaded_model.LoadedModel` from an export folder or a training run."""
+"""Loading a :class:`~endodac_recipe.artifacts.loaded_model.LoadedModel` from an export folder or a training run."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import peft
 from torch import nn
 
 import dvlora
-from endodac_recipe.exports.layout import (
+from endodac_recipe.artifacts.layout import (
     EXPORT_JSON,
     depth_net_from_description,
     read_export_json,
@@ -18,10 +18,10 @@ from endodac_recipe.exports.layout import (
     strict_load,
     weights_digest,
 )
-from endodac_recipe.loaded_model import ExportError, LoadedModel, model_of_run
+from endodac_recipe.artifacts.loaded_model import ExportError, LoadedModel, model_of_run
 from endodac_recipe.models import DepthNet, load_depth_anything
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet
-from endodac_recipe.run import Run
+from endodac_recipe.training.run_folder import RunFolder
 
 
 def _load_base(folder: Path, info: dict[str, Any]) -> DepthNet:
@@ -103,6 +103,7 @@ def load_export(folder: Path | str, adapter: Optional[str] = None, merged: bool 
             adapter=name,
             adapters=[name] if merged else names,
             source=folder,
+            random_weights=info["base"].get("weights") is None,
         )
 
     loaded = heads(adapter, depth.eval())
@@ -129,7 +130,7 @@ def load_model(path: Path | str, adapter: Optional[str] = None, merged: bool = F
     path = Path(path)
     if (path / EXPORT_JSON).is_file():
         return load_export(path, adapter=adapter, merged=merged)
-    run = Run(path)
+    run = RunFolder(path)
     if run.is_run():
         if adapter not in (None, "default"):
             raise ExportError(f"a training run holds one adapter ('default'), not {adapter!r}.")

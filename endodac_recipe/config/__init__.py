@@ -1,5 +1,5 @@
 """The training configuration: four typed option groups in one dataclass, read from flags and YAML, saved
-beside each run (the groups: :mod:`endodac_recipe.config_groups`)."""
+beside each run (the groups: :mod:`endodac_recipe.config.groups`)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 import yaml
 
 from endodac_recipe.atomic_files import write_text_atomic
-from endodac_recipe.config_groups import (
+from endodac_recipe.config.data_kinds import TRAIN_KINDS
+from endodac_recipe.config.groups import (
     GROUPS,
     OPTION_GROUPS,
     OPTIONS,
@@ -25,10 +26,9 @@ from endodac_recipe.config_groups import (
     flatten_options,
     option_field,
 )
-from endodac_recipe.config_values import OptionTypeError, read_options
-from endodac_recipe.data_kinds import TRAIN_KINDS
+from endodac_recipe.config.values import OptionTypeError, read_options
 
-#: The kinds ``--data`` may train on (the registry: :mod:`endodac_recipe.data_kinds`).
+#: The kinds ``--data`` may train on (the registry: :mod:`endodac_recipe.config.data_kinds`).
 TRAIN_DATA: tuple[str, ...] = TRAIN_KINDS
 #: What the training summary and every depth report say of a run without --weights.
 RANDOM_WEIGHTS_NOTE = (

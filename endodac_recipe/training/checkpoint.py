@@ -17,8 +17,8 @@ from torch import nn
 
 from endodac_recipe.atomic_files import load_checkpoint
 from endodac_recipe.config import TrainConfig
-from endodac_recipe.config_groups import flatten_options
-from endodac_recipe.system import EndoDACSystem
+from endodac_recipe.config.groups import flatten_options
+from endodac_recipe.training.system import EndoDACSystem
 
 CHECKPOINT_FORMAT = "endodac-train-checkpoint/1"
 

@@ -1,4 +1,4 @@
-"""The options of a synthetic foundation (:mod:`endodac_recipe.foundation`), importable without torch
+"""The options of a synthetic foundation (:mod:`endodac_recipe.foundation.build`), importable without torch
 so that ``prepare foundation --help`` answers at once."""
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def depth_anything_file_name(encoder: str, version: str) -> str:
 class FoundationConfig:
     """What a foundation is trained from; the same options (seed included) give the same files."""
 
-    encoder: Literal["vits", "vitb", "vitl"] = field(default="vits", metadata={"help": "DINOv2 ViT size."})
+    backbone: Literal["vits", "vitb", "vitl"] = field(default="vits", metadata={"help": "DINOv2 ViT size."})
     version: Literal["v1", "v2"] = field(
         default="v1", metadata={"help": "Depth Anything version (which blocks feed the head)."}
     )
@@ -72,3 +72,11 @@ class FoundationConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "FoundationConfig":
+        """From :meth:`to_dict`'s output; a manifest written before 2026-12-22 names the ViT size ``encoder``."""
+        values = dict(values)
+        if "encoder" in values:
+            values.setdefault("backbone", values.pop("encoder"))
+        return cls(**values)

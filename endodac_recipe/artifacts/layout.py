@@ -10,7 +10,7 @@ An export folder::
     adapters/<name>/adapter_model.safetensors
     adapters/<name>/pose_intrinsics.safetensors   the Pose-Intrinsics net
     merged/<name>.safetensors            with --merge: one DepthNet state dict, adapters merged
-    onnx/<name>/depth_net.onnx           with --onnx: that DepthNet as ONNX (see endodac_recipe.deploy)
+    onnx/<name>/depth_net.onnx           with --onnx: that DepthNet as ONNX (see endodac_recipe.artifacts.onnx)
 
 Several adapters (one per endoscope) share one frozen DepthNet: export each run into the same folder
 under its own ``--adapter-name``; ``load_model(folder, adapter=NAME)`` picks one (PEFT named adapters).
@@ -28,7 +28,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 from torch import nn
 
-from endodac_recipe.loaded_model import ExportError
+from endodac_recipe.artifacts.loaded_model import ExportError
 from endodac_recipe.models import DepthNet, DepthNetConfig
 
 EXPORT_FORMAT = "endodac-export/1"

@@ -1,4 +1,4 @@
-"""The typed inputs and outputs of EndoDAC's composite losses (:mod:`endodac_recipe.losses`).
+"""The typed inputs and outputs of EndoDAC's composite losses (:mod:`endodac_recipe.objective.losses`).
 
 Their own module so that the networks that build them (:mod:`endodac_recipe.models.lighting`) do not depend on
 the losses. Shapes are checked when a value is built; a scale s has resolution (H / 2^s, W / 2^s).
@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 from torch import Tensor
 
-from endodac_recipe.geometry import check_shape
+from endodac_recipe.objective.geometry import check_shape
 
 __all__ = ["LightingTerms", "LossWeights", "MainLossBreakdown", "PositionLossBreakdown", "ReprojectionTerms"]
 

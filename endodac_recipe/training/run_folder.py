@@ -1,14 +1,14 @@
-"""A training run: its folder, its resolved config, its checkpoint, metrics and export, and loading it back.
+"""A training run's folder: its resolved config, its checkpoint, metrics and export, and loading the run back.
 
 The folder of a run::
 
     config.yaml                      the resolved configuration
-    checkpoints/last.pt              the last checkpoint (:mod:`endodac_recipe.training_checkpoint`)
+    checkpoints/last.pt              the last checkpoint (:mod:`endodac_recipe.training.checkpoint`)
     base/depth_net.safetensors       the frozen DepthNet when it started from random weights
     tensorboard/                     logs
-    metrics.json, metrics.md         evaluation (:mod:`endodac_recipe.evaluation`)
+    metrics.json, metrics.md         evaluation (:mod:`endodac_recipe.evaluation.evaluate`)
     training_summary.json            steps, losses, time; how the DepthNet started
-    export/                          the adapter export (:mod:`endodac_recipe.export_writer`)
+    export/                          the adapter export (:mod:`endodac_recipe.artifacts.writer`)
 
 Within one process results travel as objects (:class:`TrainedRun`, the evaluation report); these files are
 for the next process (``evaluate``, ``export``, ``infer``, a resumed run).
@@ -25,11 +25,11 @@ from endodac_recipe.config import TrainConfig
 
 if TYPE_CHECKING:  # the layout is torch-free; loading imports the networks
     from endodac_recipe.models import DepthNet
-    from endodac_recipe.system import EndoDACSystem
+    from endodac_recipe.training.system import EndoDACSystem
 
 
 @dataclass(frozen=True)
-class Run:
+class RunFolder:
     """The folder of a training run and what is in it (see the module docstring)."""
 
     root: Path
@@ -96,7 +96,7 @@ class Run:
 
     def load_base_depth_net(self, config: TrainConfig) -> DepthNet:
         """The run's frozen DepthNet: the saved random base if there is one, else ``config.weights``."""
-        from endodac_recipe.system import build_base_depth_net
+        from endodac_recipe.training.system import build_base_depth_net
 
         if self.base_weights.is_file():
             from safetensors.torch import load_file
@@ -114,8 +114,8 @@ class Run:
         Returns the trained run and the checkpoint's content.
         """
         import dvlora
-        from endodac_recipe.system import build_system
-        from endodac_recipe.training_checkpoint import ever_trainable, load_trainable_state, read_training_checkpoint
+        from endodac_recipe.training.checkpoint import ever_trainable, load_trainable_state, read_training_checkpoint
+        from endodac_recipe.training.system import build_system
 
         config = self.read_config()
         state = read_training_checkpoint(checkpoint or self.checkpoint)
@@ -134,12 +134,12 @@ class TrainedRun:
 
     Attributes:
         run: the run's folder.
-        system: every network of the run (:class:`~endodac_recipe.system.EndoDACSystem`).
+        system: every network of the run (:class:`~endodac_recipe.training.system.EndoDACSystem`).
         config: the resolved configuration.
         step: optimiser steps taken.
     """
 
-    run: Run
+    run: RunFolder
     system: EndoDACSystem
     config: TrainConfig
     step: int
@@ -148,6 +148,6 @@ class TrainedRun:
 def load_trained_system(
     run_dir: Path | str, checkpoint: Optional[Path] = None
 ) -> tuple[EndoDACSystem, TrainConfig, dict[str, Any]]:
-    """A run's networks (CPU, eval mode), its config and its checkpoint's content (see :meth:`Run.load`)."""
-    trained, state = Run(Path(run_dir)).load(checkpoint)
+    """A run's networks (CPU, eval mode), its config and its checkpoint's content (see :meth:`RunFolder.load`)."""
+    trained, state = RunFolder(Path(run_dir)).load(checkpoint)
     return trained.system, trained.config, state

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, ClassVar, Literal, Optional, get_type_hints
 
-from endodac_recipe.config_values import checked_option
-from endodac_recipe.data_kinds import TRAIN_KINDS
+from endodac_recipe.config.data_kinds import TRAIN_KINDS
+from endodac_recipe.config.values import checked_option
 
 __all__ = [
     "GROUPS",
@@ -34,7 +34,7 @@ __all__ = [
     "option_field",
 ]
 
-DataKind = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
+DataKindName = Literal["synthetic", "scared", "hamlyn", "c3vd", "video", "folder"]
 #: Patch size of the DINOv2 ViT, and the factor the decoder pyramid needs (4 scales, ResNet strides).
 PATCH, PYRAMID = 14, 32
 
@@ -97,7 +97,7 @@ class DataOptions(_Group):
     """What data a run trains and evaluates on, how large its frames are and how it is read."""
 
     GROUP: ClassVar[str] = "data"
-    kind: DataKind = _option("scared", "Training data: synthetic, scared, video, folder.", name="data")
+    kind: DataKindName = _option("scared", "Training data: synthetic, scared, video, folder.", name="data")
     data_path: str = _option("", "Data root / video / frame folder (synthetic: generated if missing).")
     split: str = _option("train", "Split file name (synthetic/scared).")
     eval_data: str = _option("", "Data to evaluate on after training (default: same as --data).")
