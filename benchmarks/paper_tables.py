@@ -528,15 +528,12 @@ def markdown(result: dict[str, Any]) -> str:
 
 def _ordering(rows: dict[str, dict[str, Any]], better: str, worse: str, protocol: str) -> tuple[str, str]:
     """``holds`` / ``does not hold`` on Abs Rel under ``protocol`` (lower is better); ``within the seed spread``
-    when both rows have a seed std and their difference is smaller than the larger std."""
+    when at least one row has a seed std and their difference is smaller than the larger std (a row run with one
+    seed varies with the seed as much as one run with several: its single value is no more exact)."""
     a, b = rows[better][protocol], rows[worse][protocol]
     text = f"{better} beats {worse} ({protocol}: Abs Rel {a['abs_rel']:.3f} vs {b['abs_rel']:.3f})"
     spread = max(a.get("abs_rel_std") or 0.0, b.get("abs_rel_std") or 0.0)
-    if (
-        a.get("abs_rel_std") is not None
-        and b.get("abs_rel_std") is not None
-        and abs(a["abs_rel"] - b["abs_rel"]) < spread
-    ):
+    if spread > 0.0 and abs(a["abs_rel"] - b["abs_rel"]) < spread:
         return text, "within the seed spread"
     return text, "holds" if a["abs_rel"] < b["abs_rel"] else "does not hold"
 

@@ -48,6 +48,7 @@ def test_an_ordering_inside_the_seed_spread_is_not_called_a_result():
         "lora": _row(0.269, 0.2, median_std=0.002),
         "endodac": _row(0.268, 0.15, median_std=0.001),
         "full": _row(0.25, 0.14),
+        "dvlora": _row(0.2685, 0.2),
     }
     status = _status(rows)
     assert status["zero_shot beats constant (aligned"] == "holds"  # 0.16 < 0.28 (median-scaled it would not)
@@ -55,7 +56,9 @@ def test_an_ordering_inside_the_seed_spread_is_not_called_a_result():
     assert status["endodac beats endodac_step0 (median_scaled"] == "does not hold"  # 0.268 > 0.25
     assert status["endodac beats endodac_step0 (aligned"] == "holds"  # 0.15 < 0.17
     assert status["endodac beats lora (median_scaled"] == "within the seed spread"  # 0.001 apart, std 0.002
-    assert status["endodac beats full (median_scaled"] == "does not hold"  # one seed of full: compared as measured
+    assert status["endodac beats full (median_scaled"] == "does not hold"  # one seed of full, 0.018 apart: beyond
+    # one seed of dvlora 0.0005 from endodac, whose seeds spread by 0.001: a single seed varies as much
+    assert status["endodac beats dvlora (median_scaled"] == "within the seed spread"
     warm = "the warm start keeps the foundation"  # endodac_step0 within 0.02 of zero_shot, aligned
     assert status[warm] == "holds"
     rows["lora"]["median_scaled"]["abs_rel"] = 0.275
