@@ -44,5 +44,5 @@ def test_cpu_path_runs_with_tiny_sizes(tmp_path: Path) -> None:
     assert "versions: torch" in result.stdout
     for section in ("batch 1 (latency", "Same, batch 2", "DV-LoRA vs PEFT LoRA", "Full training step, bf16 vs fp32"):
         assert section in report
-    assert "| default: batched frames, channels-last, fused AdamW | " in report and "| default, fp32 | " in report
+    assert "| default: batched frames, layout by size, fused AdamW | " in report and "| default, fp32 | " in report
     assert "ratio DV-LoRA r=4, lora phase / PEFT LoRA" in report
