@@ -50,10 +50,7 @@ def parameter_counts(model: nn.Module) -> ParameterCounts:
             roles.update((id(p), "original") for p in module.original_module.parameters())
             roles.update((id(p), "modules_to_save") for p in module.modules_to_save.parameters())
     counts = dict.fromkeys(("factors", "vectors", "conv_neck", "modules_to_save", "frozen", "original"), 0)
-    seen: set[int] = set()
-    for p in model.parameters():
-        if id(p) not in seen:
-            seen.add(id(p))
-            counts[roles.get(id(p), "frozen")] += p.numel()
+    for p in model.parameters():  # each tensor once: parameters() skips a tensor shared by several modules
+        counts[roles.get(id(p), "frozen")] += p.numel()
     del counts["original"]
     return ParameterCounts(**counts)
