@@ -73,7 +73,8 @@ def _check_pair(a: Tensor, name_a: str, b: Tensor, name_b: str) -> None:
 def _box_mean_3x3(x: Tensor) -> Tensor:
     """(B, C, H + 2, W + 2) -> (B, C, H, W) mean over 3x3 windows, as ``F.avg_pool2d(x, 3, 1)``.
 
-    Separable sums of shifted slices: several times faster than ``avg_pool2d`` on CPU, forward and backward.
+    Separable sums of shifted slices: 1.6-1.9x faster than ``avg_pool2d`` on CPU, forward and backward
+    (``benchmarks/ssim_speed.py``).
     """
     rows = x[..., :, :-2] + x[..., :, 1:-1] + x[..., :, 2:]
     return (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
@@ -94,10 +95,14 @@ def ssim_loss(x: Tensor, y: Tensor) -> Tensor:
         (B, C, H, W) loss per pixel and channel, 0 where x == y.
     """
     _check_pair(x, "x", y, "y")
-    c = x.shape[1]
-    # the five local means in one pass over a stacked, padded tensor
-    stacked = F.pad(torch.cat([x, y, x * x, y * y, x * y], dim=1), (1, 1, 1, 1), mode="reflect")
-    mu_x, mu_y, mean_xx, mean_yy, mean_xy = _box_mean_3x3(stacked).split(c, dim=1)
+    # Each local mean on its own padded tensor. One stacked (B, 5C, H, W) tensor, split afterwards, costs a
+    # concatenation and, in the backward, a zero gradient the stack's size per slice: 0.65x avg_pool2d's speed at
+    # 256x320, where separate tensors are 1.66x (benchmarks/ssim_speed.py; benchmarks/README.md, "after the SSIM
+    # change").
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x, mu_y = _box_mean_3x3(x), _box_mean_3x3(y)
+    mean_xx, mean_yy, mean_xy = _box_mean_3x3(x * x), _box_mean_3x3(y * y), _box_mean_3x3(x * y)
     sigma_x = mean_xx - mu_x**2
     sigma_y = mean_yy - mu_y**2
     sigma_xy = mean_xy - mu_x * mu_y
