@@ -28,23 +28,15 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
-from endodac_recipe.objective.losses import ssim_loss  # noqa: E402
+from endodac_recipe.objective.losses import ssim_from_local_means, ssim_loss  # noqa: E402
 
-C1, C2 = 0.01**2, 0.03**2
 SHAPES = ((4, 3, 96, 128), (8, 3, 256, 320), (16, 3, 256, 320))
-
-
-def _ssim_from_means(mu_x, mu_y, mean_xx, mean_yy, mean_xy):
-    sigma_x, sigma_y, sigma_xy = mean_xx - mu_x**2, mean_yy - mu_y**2, mean_xy - mu_x * mu_y
-    numerator = (2 * mu_x * mu_y + C1) * (2 * sigma_xy + C2)
-    denominator = (mu_x**2 + mu_y**2 + C1) * (sigma_x + sigma_y + C2)
-    return torch.clamp((1 - numerator / denominator) / 2, 0, 1)
 
 
 def avg_pool(x, y):
     x, y = F.pad(x, (1, 1, 1, 1), mode="reflect"), F.pad(y, (1, 1, 1, 1), mode="reflect")
     pool = lambda t: F.avg_pool2d(t, 3, 1)  # noqa: E731
-    return _ssim_from_means(pool(x), pool(y), pool(x * x), pool(y * y), pool(x * y))
+    return ssim_from_local_means(pool(x), pool(y), pool(x * x), pool(y * y), pool(x * y))
 
 
 def stacked_box(x, y):
@@ -52,7 +44,7 @@ def stacked_box(x, y):
     s = F.pad(torch.cat([x, y, x * x, y * y, x * y], dim=1), (1, 1, 1, 1), mode="reflect")
     rows = s[..., :, :-2] + s[..., :, 1:-1] + s[..., :, 2:]
     means = (rows[..., :-2, :] + rows[..., 1:-1, :] + rows[..., 2:, :]) / 9
-    return _ssim_from_means(*means.split(c, dim=1))
+    return ssim_from_local_means(*means.split(c, dim=1))
 
 
 WAYS = {"avg_pool2d": avg_pool, "stacked box": stacked_box, "ssim_loss": ssim_loss}

@@ -51,6 +51,7 @@ __all__ = [
     "normalise_disparity",
     "photometric_error",
     "position_loss",
+    "ssim_from_local_means",
     "ssim_loss",
 ]
 
@@ -103,6 +104,11 @@ def ssim_loss(x: Tensor, y: Tensor) -> Tensor:
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu_x, mu_y = _box_mean_3x3(x), _box_mean_3x3(y)
     mean_xx, mean_yy, mean_xy = _box_mean_3x3(x * x), _box_mean_3x3(y * y), _box_mean_3x3(x * y)
+    return ssim_from_local_means(mu_x, mu_y, mean_xx, mean_yy, mean_xy)
+
+
+def ssim_from_local_means(mu_x: Tensor, mu_y: Tensor, mean_xx: Tensor, mean_yy: Tensor, mean_xy: Tensor) -> Tensor:
+    """``clamp((1 - SSIM) / 2, 0, 1)`` from the five local means (however they were pooled; :func:`ssim_loss`)."""
     sigma_x = mean_xx - mu_x**2
     sigma_y = mean_yy - mu_y**2
     sigma_xy = mean_xy - mu_x * mu_y
