@@ -15,6 +15,12 @@ test split) and trains one network at a time with the other quantities set to th
   from Depth Anything's head, or random), the same loss plus EndoDAC's edge-aware smoothness, warped with
   the exact motion. Does self-supervision improve the foundation's depth on this target when the motion
   is right? Reported per N steps: Abs Rel (median-scaled and aligned) on held-out frames of the draw.
+* **intrinsics with the true depth** (``intrinsics_true_depth``): the Pose-Intrinsics net alone, pose and K
+  both learned, each pair warped with its own predicted K (training with learned intrinsics, paper §2), on the
+  draw and on draws of the same domain whose camera turns more (``--rotation``). Under a pure translation a
+  focal length k f with a lateral translation t / k warps every pixel the same way; only rotation tells them
+  apart (Gordon et al. 2019, cited by the paper beside eq. 4). Reported per N steps: the percentage error of
+  fx, fy, cx, cy on held-out pairs, the translation's cosine, the loss, and each draw's measured rotation.
 
 Depth is in the network's units for the pose diagnostic: the exact depth times one global factor that
 puts its median at 0.2, the depth of a sigmoid output of 0.5 under the recipe's 0.1-150 range, so the
@@ -27,7 +33,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Optional
 
@@ -60,6 +66,11 @@ from endodac_recipe.objective.losses import edge_aware_smoothness, normalise_dis
 #: The draw's seed: not the paper tables' target seed (1000), so no frame of its test split is seen here.
 DRAW_SEED = 2000
 NETWORK_MEDIAN_DEPTH = 0.2
+#: The intrinsics diagnostic's second draw: the camera turns this many degrees per frame (the target's 0.3 x 10),
+#: its sinusoids' periods shortened to ROTATED_PERIODS frames so the tilt bound (25 degrees from the rest pose)
+#: does not cut the pan and tilt back to the target's: a focal length is observable only through them.
+ROTATED_DRAW_DEG = 3.0
+ROTATED_PERIODS = (30.0, 90.0)
 
 
 @dataclass
@@ -109,18 +120,83 @@ def load_triplets(root: Path, config, spacing: int, height: int, width: int) -> 
     return Triplets(torch.stack(images), torch.stack(depths), torch.stack(transforms), torch.stack(ks))
 
 
-def _min_reprojection(images: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, transforms: list[torch.Tensor]):
-    """Per-pixel minimum over the two sources of the photometric error (paper eq. 5); (B, 1, H, W)."""
-    inv_K = torch.linalg.inv(K)
+def _min_reprojection(
+    images: torch.Tensor, depth: torch.Tensor, K: torch.Tensor | list[torch.Tensor], transforms: list[torch.Tensor]
+):
+    """Per-pixel minimum over the two sources of the photometric error (paper eq. 5); (B, 1, H, W).
+
+    ``K``: one (B, 4, 4) intrinsics for both sources, or one per source (what the Pose-Intrinsics net predicts
+    for each pair).
+    """
+    Ks = K if isinstance(K, list) else [K] * len(transforms)
     errors = [
-        photometric_error(warp_image(images[:, 1 + j], depth, K, inv_K, T).image, images[:, 0])
-        for j, T in enumerate(transforms)
+        photometric_error(warp_image(images[:, 1 + j], depth, Kj, torch.linalg.inv(Kj), T).image, images[:, 0])
+        for j, (Kj, T) in enumerate(zip(Ks, transforms))
     ]
     return torch.cat(errors, 1).min(1, keepdim=True).values
 
 
+def _outputs(net: PoseIntrinsicsNet, images: torch.Tensor):
+    """The net's outputs for the pairs (t-k, t) and (t+k, t)."""
+    return [net(images[:, 1 + j], images[:, 0], source_after_target=after) for j, after in enumerate((False, True))]
+
+
 def _predicted(net: PoseIntrinsicsNet, images: torch.Tensor) -> list[torch.Tensor]:
-    return [net(images[:, 1 + j], images[:, 0], source_after_target=after).T for j, after in enumerate((False, True))]
+    return [out.T for out in _outputs(net, images)]
+
+
+def rotation_deg_per_frame(data: Triplets) -> float:
+    """The mean rotation angle of T(t -> t+k) over the triplets, degrees (what makes the focal length observable)."""
+    R = data.T[:, 1, :3, :3].double()
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return float(torch.rad2deg(torch.arccos(cos)).mean())
+
+
+def intrinsics_percentage_error(K: torch.Tensor, true: torch.Tensor) -> dict[str, float]:
+    """|predicted - true| / true x 100 for fx, fy, cx, cy of two (4, 4) pixel intrinsics (paper Table 3's measure)."""
+    where = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}
+    return {name: float(100 * abs(K[i, j] - true[i, j]) / abs(true[i, j])) for name, (i, j) in where.items()}
+
+
+def intrinsics_true_depth(
+    data: Triplets, held: Triplets, encoder: Optional[Path], steps: int, lr: float, every: int
+) -> dict[str, Any]:
+    """Train the Pose-Intrinsics net alone, pose *and* K, warping with the exact depth; the curve of its K error.
+
+    The project's pose settings (temporal input order, output x 0.01); each pair warps with the K predicted for
+    it, as in training with learned intrinsics. Reported: the percentage error of the mean predicted K on the
+    held-out pairs, and the translation's cosine to the true one.
+    """
+    unit = NETWORK_MEDIAN_DEPTH / float(data.depth.median())
+    torch.manual_seed(0)
+    net = PoseIntrinsicsNet(encoder_weights=encoder, input_order="temporal", pose_scale=1e-2)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=lr)
+    generator = torch.Generator().manual_seed(0)
+    curve, losses, start = [], [], time.perf_counter()
+
+    def probe(step: int) -> None:
+        net.eval()
+        with torch.no_grad():
+            outs = _outputs(net, held.images)
+            K = torch.cat([out.K for out in outs]).mean(0)
+            cosine = F.cosine_similarity(outs[1].T[:, :3, 3], held.T[:, 1, :3, 3], dim=1).mean()
+        curve.append({"step": step, "error_pct": intrinsics_percentage_error(K, held.K[0]), "cosine": float(cosine)})
+        net.train()
+
+    probe(0)
+    for step in range(1, steps + 1):
+        idx = torch.randint(0, len(data), (4,), generator=generator)
+        x = data.images[idx]
+        outs = _outputs(net, x)
+        loss = _min_reprojection(x, data.depth[idx, None] * unit, [o.K for o in outs], [o.T for o in outs]).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        if step % every == 0 or step == steps:
+            probe(step)
+            curve[-1]["loss"] = float(np.mean(losses[-every:]))
+    return {"curve": curve, "seconds": time.perf_counter() - start}
 
 
 def pose_true_depth(
@@ -245,7 +321,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--inits", nargs="+", default=["depth-anything", "random"], help="depth diagnostic starts")
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--spacing", type=int, default=1)
-    parser.add_argument("--only", choices=("pose", "depth"), default=None)
+    parser.add_argument(
+        "--rotation",
+        type=float,
+        nargs="+",
+        default=[ROTATED_DRAW_DEG],
+        help="intrinsics diagnostic: besides the target's own draw, draws whose camera turns this many degrees per "
+        "frame (the target's trajectory otherwise, with sinusoid periods of 30-90 frames)",
+    )
+    parser.add_argument("--only", choices=("pose", "depth", "intrinsics"), default=None)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     foundation = read_foundation(args.tables / "foundation")
@@ -281,6 +365,25 @@ def main(argv: Optional[list[str]] = None) -> int:
             )
             result["depth_true_pose"].append(r)
             print(f"depth_true_pose {init}: " + json.dumps(r["curve"]), flush=True)
+    if args.only in (None, "intrinsics"):
+        result["intrinsics_true_depth"] = []
+        draws = [(None, data, held)]
+        for degrees in args.rotation:
+            rotated = replace(config, trajectory=dict(rotation_deg_per_frame=degrees, period_frames=ROTATED_PERIODS))
+            root = ensure_synthetic_dataset(args.tables / f"diagnostic_draw_rotation{degrees:g}", rotated)
+            draws.append((degrees, *load_triplets(root, rotated, args.spacing, f.height, f.width).split()))
+        for degrees, train_part, held_part in draws:
+            r = intrinsics_true_depth(train_part, held_part, foundation.pose_weights, args.steps, args.lr, args.every)
+            r = {
+                "draw_rotation_deg_per_frame": degrees,
+                "rotation_deg_per_frame": rotation_deg_per_frame(train_part),
+                **r,
+            }
+            result["intrinsics_true_depth"].append(r)
+            print(
+                f"intrinsics_true_depth {r['rotation_deg_per_frame']:.2f} deg/frame: " + json.dumps(r["curve"]),
+                flush=True,
+            )
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -1,0 +1,70 @@
+"""benchmarks/ssl_diagnostics.py: the measures its intrinsics diagnostic reports, and the ambiguity it is about."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from endodac_recipe.objective.geometry import warp_image
+from recipe_fixtures import load_benchmark
+
+
+def _rotation(axis: tuple[float, float, float], degrees: float) -> torch.Tensor:
+    """Rodrigues' formula, written out: R = I + sin(a) [n]x + (1 - cos(a)) [n]x^2."""
+    n = torch.tensor(axis, dtype=torch.float64)
+    n = n / n.norm()
+    cross = torch.tensor([[0, -n[2], n[1]], [n[2], 0, -n[0]], [-n[1], n[0], 0]], dtype=torch.float64)
+    a = math.radians(degrees)
+    return torch.eye(3, dtype=torch.float64) + math.sin(a) * cross + (1 - math.cos(a)) * cross @ cross
+
+
+def _transform(R: torch.Tensor, t: tuple[float, float, float]) -> torch.Tensor:
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3], T[:3, 3] = R, torch.tensor(t, dtype=torch.float64)
+    return T
+
+
+def _K(fx: float, fy: float, cx: float, cy: float) -> torch.Tensor:
+    K = torch.eye(4, dtype=torch.float64)
+    K[0, 0], K[1, 1], K[0, 2], K[1, 2] = fx, fy, cx, cy
+    return K
+
+
+def test_rotation_per_frame_and_intrinsics_error_against_hand_computed_values() -> None:
+    bench = load_benchmark("ssl_diagnostics")
+    angles = (0.5, 2.0, 3.5)
+    T = torch.stack(
+        [
+            torch.stack([torch.eye(4, dtype=torch.float64), _transform(_rotation(axis, a), (1.0, 0.0, 0.5))])
+            for axis, a in zip(((1, 0, 0), (0, 1, 1), (1, 2, 3)), angles)
+        ]
+    ).float()
+    data = bench.Triplets(torch.zeros(3, 3, 3, 4, 4), torch.ones(3, 4, 4), T, torch.eye(4).expand(3, 4, 4))
+    assert abs(bench.rotation_deg_per_frame(data) - sum(angles) / 3) < 1e-3
+    error = bench.intrinsics_percentage_error(_K(110.0, 72.0, 60.0, 50.0), _K(100.0, 80.0, 64.0, 48.0))
+    assert error == {"fx": 10.0, "fy": 10.0, "cx": 6.25, "cy": 100 * 2 / 48}
+
+
+def test_a_focal_length_trades_with_the_lateral_translation_unless_the_camera_turns() -> None:
+    """The diagnostic's premise, through the recipe's own warp (paper eq. 3-4): under a pure translation, focal
+    lengths k f with a lateral translation t / k give the same image; with the same turn added they do not."""
+    g = torch.Generator().manual_seed(0)
+    h, w = 24, 32
+    source = torch.rand(1, 3, h, w, generator=g, dtype=torch.float64)
+    depth = 2.0 + torch.rand(1, 1, h, w, generator=g, dtype=torch.float64)
+    K, k = _K(28.0, 30.0, 15.0, 12.5), 1.3
+    Kk = _K(28.0 * k, 30.0 * k, 15.0, 12.5)
+
+    def warp(K: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+        return warp_image(source, depth, K[None], torch.linalg.inv(K)[None], T[None]).image
+
+    still = torch.eye(3, dtype=torch.float64)
+    t = (0.06, -0.04, 0.1)
+    scaled = (t[0] / k, t[1] / k, t[2])
+    assert torch.allclose(warp(K, _transform(still, t)), warp(Kk, _transform(still, scaled)), atol=1e-9)
+    # the focal lengths do matter to the warp: without the traded translation the image changes
+    assert (warp(K, _transform(still, t)) - warp(Kk, _transform(still, t))).abs().mean() > 1e-2
+    turned = _rotation((0.3, 1.0, 0.0), 4.0)
+    difference = (warp(K, _transform(turned, t)) - warp(Kk, _transform(turned, scaled))).abs().mean()
+    assert difference > 1e-2, float(difference)
