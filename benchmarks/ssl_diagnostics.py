@@ -21,6 +21,9 @@ test split) and trains one network at a time with the other quantities set to th
   focal length k f with a lateral translation t / k warps every pixel the same way; only rotation tells them
   apart (Gordon et al. 2019, cited by the paper beside eq. 4). Reported per N steps: the percentage error of
   fx, fy, cx, cy on held-out pairs, the translation's cosine, the loss, and each draw's measured rotation.
+* **the focal landscape** (``focal_landscape``, ``--only focal``): no network. Per focal scale k, the loss of
+  pairs of each draw warped with the exact depth and k fx, k fy, each pair's pose fitted to make up for it:
+  the share of the motion's photometric signal a focal length off by k loses (0: not observable).
 
 Depth is in the network's units for the pose diagnostic: the exact depth times one global factor that
 puts its median at 0.2, the depth of a sigmoid output of 0.5 under the recipe's 0.1-150 range, so the
@@ -60,7 +63,7 @@ from endodac_recipe.foundation.build import read_foundation  # noqa: E402
 from endodac_recipe.metrics import DepthEvaluation, DepthProtocol  # noqa: E402
 from endodac_recipe.models import apply_dvlora, load_depth_anything, warm_start_decoders  # noqa: E402
 from endodac_recipe.models.pose_intrinsics import PoseIntrinsicsNet  # noqa: E402
-from endodac_recipe.objective.geometry import disp_to_depth, warp_image  # noqa: E402
+from endodac_recipe.objective.geometry import disp_to_depth, transformation_from_parameters, warp_image  # noqa: E402
 from endodac_recipe.objective.losses import edge_aware_smoothness, normalise_disparity, photometric_error  # noqa: E402
 
 #: The draw's seed: not the paper tables' target seed (1000), so no frame of its test split is seen here.
@@ -156,6 +159,54 @@ def intrinsics_percentage_error(K: torch.Tensor, true: torch.Tensor) -> dict[str
     """|predicted - true| / true x 100 for fx, fy, cx, cy of two (4, 4) pixel intrinsics (paper Table 3's measure)."""
     where = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}
     return {name: float(100 * abs(K[i, j] - true[i, j]) / abs(true[i, j])) for name, (i, j) in where.items()}
+
+
+def focal_landscape(
+    data: Triplets, scales: tuple[float, ...], steps: int = 200, pairs: int = 32
+) -> list[dict[str, Any]]:
+    """How much of the motion's photometric signal a wrong focal length costs, the pose free to make up for it.
+
+    For each scale k: the photometric error (SSIM 0.85 + L1) of ``pairs`` pairs (t, t+k) of the draw, warped
+    with the exact depth and K with k fx, k fy (cx, cy exact), each pair's 6-DoF pose fitted by Adam (``steps``,
+    cosine decay) from the pure-translation optimum: the true pose with its lateral translation / k. Reported per
+    k: that loss, and ``signal_lost``, (L(k) - L(1)) / (L(still) - L(1)), the share of what the motion explains
+    (L(still): the unwarped source) that the wrong focal length loses; 0 where a focal length is not observable.
+    """
+    idx = torch.linspace(0, len(data) - 1, min(pairs, len(data))).round().long()
+    target, source = data.images[idx, 0], data.images[idx, 2]
+    depth, T, K = data.depth[idx, None], data.T[idx, 1], data.K[idx]
+    with torch.no_grad():
+        still = float(photometric_error(source, target).mean())
+
+    def fitted(k: float) -> float:
+        Kk, T0 = K.clone(), T.clone()
+        Kk[:, 0, 0] *= k
+        Kk[:, 1, 1] *= k
+        T0[:, :2, 3] /= k
+        inv_Kk = torch.linalg.inv(Kk)
+        w = torch.full((len(idx), 3), 1e-6, requires_grad=True)
+        t = torch.zeros(len(idx), 3, requires_grad=True)
+        # about 0.1 degree and 0.02 mm per step at first: the offsets a wrong focal length needs are small
+        optimizer = torch.optim.Adam([{"params": [w], "lr": 2e-3}, {"params": [t], "lr": 2e-2}])
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
+        for _ in range(steps):
+            loss = photometric_error(
+                warp_image(source, depth, Kk, inv_Kk, transformation_from_parameters(w, t) @ T0).image, target
+            ).mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            schedule.step()
+        with torch.no_grad():
+            T1 = transformation_from_parameters(w, t) @ T0
+            return float(photometric_error(warp_image(source, depth, Kk, inv_Kk, T1).image, target).mean())
+
+    losses = {k: fitted(k) for k in sorted({*scales, 1.0})}
+    exact = losses[1.0]
+    return [
+        {"scale": k, "loss": loss, "still": still, "signal_lost": (loss - exact) / max(still - exact, 1e-12)}
+        for k, loss in losses.items()
+    ]
 
 
 def intrinsics_true_depth(
@@ -329,7 +380,14 @@ def main(argv: Optional[list[str]] = None) -> int:
         help="intrinsics diagnostic: besides the target's own draw, draws whose camera turns this many degrees per "
         "frame (the target's trajectory otherwise, with sinusoid periods of 30-90 frames)",
     )
-    parser.add_argument("--only", choices=("pose", "depth", "intrinsics"), default=None)
+    parser.add_argument(
+        "--focal-scales",
+        type=float,
+        nargs="+",
+        default=[0.6, 0.75, 0.9, 1.1, 1.33, 1.67],
+        help="focal landscape: the focal-length scales k tried (1 is always added)",
+    )
+    parser.add_argument("--only", choices=("pose", "depth", "intrinsics", "focal"), default=None)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     foundation = read_foundation(args.tables / "foundation")
@@ -365,13 +423,27 @@ def main(argv: Optional[list[str]] = None) -> int:
             )
             result["depth_true_pose"].append(r)
             print(f"depth_true_pose {init}: " + json.dumps(r["curve"]), flush=True)
-    if args.only in (None, "intrinsics"):
-        result["intrinsics_true_depth"] = []
-        draws = [(None, data, held)]
+    draws = [(None, data, held)]
+    if args.only in (None, "intrinsics", "focal"):
         for degrees in args.rotation:
             rotated = replace(config, trajectory=dict(rotation_deg_per_frame=degrees, period_frames=ROTATED_PERIODS))
             root = ensure_synthetic_dataset(args.tables / f"diagnostic_draw_rotation{degrees:g}", rotated)
             draws.append((degrees, *load_triplets(root, rotated, args.spacing, f.height, f.width).split()))
+    if args.only in (None, "focal"):
+        result["focal_landscape"] = []
+        for degrees, train_part, _ in draws:
+            r = {
+                "draw_rotation_deg_per_frame": degrees,
+                "rotation_deg_per_frame": rotation_deg_per_frame(train_part),
+                "landscape": focal_landscape(train_part, tuple(args.focal_scales)),
+            }
+            result["focal_landscape"].append(r)
+            print(
+                f"focal_landscape {r['rotation_deg_per_frame']:.2f} deg/frame: " + json.dumps(r["landscape"]),
+                flush=True,
+            )
+    if args.only in (None, "intrinsics"):
+        result["intrinsics_true_depth"] = []
         for degrees, train_part, held_part in draws:
             r = intrinsics_true_depth(train_part, held_part, foundation.pose_weights, args.steps, args.lr, args.every)
             r = {
