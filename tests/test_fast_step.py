@@ -3,14 +3,14 @@
 Both paths start from the same weights and take one full step (flow stage, its backward and AdamW step,
 main stage, its backward) on the same tiny float32 batch. Losses, every gradient and the BatchNorm running
 statistics must agree: losses within rtol 1e-4, running statistics within rtol 1e-4 / atol 1e-6, each
-gradient tensor within a relative error ||g_fast - g_plain|| / ||g_plain|| <= 1e-3 for DepthNet, the
-Pose-Intrinsics net and K on the batched NCHW path, <= 2e-2 for the two lighting networks on it and for
-everything on the default channels-last path. The optical-flow heads start near zero (flow loss ~1e-7),
-so the lighting encoders' gradients are tiny and mostly float32 cancellation: the same kernels blocked over
-a larger batch move them by up to ~7.5e-3 relative (measured after 8f098b8 changed the SSIM's float32
-rounding; ~1e-4 before), oneDNN's channels-last kernels by up to ~1.1e-2, while the NCHW float32 step is
-itself up to ~1.4e-1 off a float64 run of the same step on those heads. DepthNet's and the pose net's
-gradients move by ~1.4e-4. A wrong BatchNorm grouping or frame order gives errors of order 1.
+gradient tensor within a relative error ||g_fast - g_plain|| / ||g_plain|| <= 1e-3 on the batched NCHW path
+and <= 2e-2 on the default channels-last path (oneDNN's channels-last kernels round differently: up to
+~1.4e-2 measured). The optical-flow heads start at std 1e-5: every gradient that reaches the lighting
+networks' encoders passes through them, and from that start it is mostly float32 cancellation (7.5e-3 apart
+between the two paths, up to ~1.4e-1 off a float64 run of the same step), so no bound on it tests anything.
+The test therefore draws the two lighting networks' heads at std 1e-2 (:func:`_wake_lighting_heads`): their
+gradients then agree to ~1e-5 and meet the same bound as DepthNet's and the pose net's (~3e-4 on the NCHW
+path). A wrong BatchNorm grouping or frame order gives errors of order 1.
 """
 
 from __future__ import annotations
@@ -28,8 +28,17 @@ from endodac_recipe.training.checkpoint import check_resumed_config
 from endodac_recipe.training.optimisers import build_optimizers, fused_adamw_runs_on
 from endodac_recipe.training.system import build_system
 
-#: The two lighting networks' parameter prefixes (their gradients are the float32-cancellation ones).
+#: The two lighting networks' parameter prefixes.
 LIGHTING = ("position.", "transform.")
+
+
+def _wake_lighting_heads(system: nn.Module) -> None:
+    """Draw the lighting networks' output heads at std 1e-2 (their near-zero start gives cancellation gradients)."""
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for name, p in system.named_parameters():
+            if name.startswith(LIGHTING) and ".heads." in name:
+                p.copy_(1e-2 * torch.randn(p.shape, generator=g))
 
 
 def _batch(b: int = 2, h: int = 64, w: int = 96, frame_ids: tuple[int, ...] = (0, -1, 1)) -> TrainBatch:
@@ -93,6 +102,7 @@ def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics
         warmup_steps=0,
     )
     plain = build_system(config, batch_sources=False, channels_last=False)
+    _wake_lighting_heads(plain)
     fast = build_system(config) if channels_last else build_system(config, channels_last=False)
     fast.load_state_dict(plain.state_dict())
     assert fast.batch_sources and not plain.batch_sources and fast.channels_last == channels_last
@@ -106,7 +116,7 @@ def test_batched_step_equals_per_frame_step(tmp_path, lighting: bool, intrinsics
     for stage in ("flow_grads", "main_grads") if lighting else ("main_grads",):
         assert expected[stage].keys() == got[stage].keys() and expected[stage]
         for name, grad in expected[stage].items():
-            _close(grad, got[stage][name], name, 2e-2 if name.startswith(LIGHTING) else tolerance)
+            _close(grad, got[stage][name], name, tolerance)
     for name, value in expected["buffers"].items():
         if value.is_floating_point():
             torch.testing.assert_close(
