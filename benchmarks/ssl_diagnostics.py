@@ -90,7 +90,8 @@ class Triplets:
         return len(self.images)
 
     def split(self, held_out: float = 0.2) -> tuple["Triplets", "Triplets"]:
-        """Train / held-out parts, the held-out part the last frames of each sequence block."""
+        """Train / held-out parts: the held-out part is the last ``held_out`` share of the triplets (so the last
+        training sequences of the draw)."""
         n = len(self)
         cut = int(round(n * (1 - held_out)))
         part = lambda a, b: Triplets(self.images[a:b], self.depth[a:b], self.T[a:b], self.K[a:b])  # noqa: E731
@@ -148,17 +149,23 @@ def _predicted(net: PoseIntrinsicsNet, images: torch.Tensor) -> list[torch.Tenso
     return [out.T for out in _outputs(net, images)]
 
 
-def rotation_deg_per_frame(data: Triplets) -> float:
-    """The mean rotation angle of T(t -> t+k) over the triplets, degrees (what makes the focal length observable)."""
+def rotation_deg_per_frame(data: Triplets, spacing: int = 1) -> float:
+    """The mean rotation angle of T(t -> t+k) over the triplets, degrees, divided by the frame spacing k (the
+    rotation is what makes the focal length observable)."""
     R = data.T[:, 1, :3, :3].double()
     cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    return float(torch.rad2deg(torch.arccos(cos)).mean())
+    return float(torch.rad2deg(torch.arccos(cos)).mean()) / spacing
 
 
 def intrinsics_percentage_error(K: torch.Tensor, true: torch.Tensor) -> dict[str, float]:
     """|predicted - true| / true x 100 for fx, fy, cx, cy of two (4, 4) pixel intrinsics (paper Table 3's measure)."""
     where = {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}
     return {name: float(100 * abs(K[i, j] - true[i, j]) / abs(true[i, j])) for name, (i, j) in where.items()}
+
+
+#: The focal landscape's pose fit: Adam learning rates of the rotation (radians) and translation (mm) offsets,
+#: about 0.1 degree and 0.02 mm per step at first (the offsets a wrong focal length needs are small), cosine decay.
+FOCAL_FIT_LR = {"rotation": 2e-3, "translation": 2e-2}
 
 
 def focal_landscape(
@@ -169,8 +176,10 @@ def focal_landscape(
     For each scale k: the photometric error (SSIM 0.85 + L1) of ``pairs`` pairs (t, t+k) of the draw, warped
     with the exact depth and K with k fx, k fy (cx, cy exact), each pair's 6-DoF pose fitted by Adam (``steps``,
     cosine decay) from the pure-translation optimum: the true pose with its lateral translation / k. Reported per
-    k: that loss, and ``signal_lost``, (L(k) - L(1)) / (L(still) - L(1)), the share of what the motion explains
-    (L(still): the unwarped source) that the wrong focal length loses; 0 where a focal length is not observable.
+    k: that loss, the loss at the start of the fit (``start_loss``), and ``signal_lost``, (L(k) - L(1)) /
+    (L(still) - L(1)), the share of what the motion explains (L(still): the unwarped source) that the wrong focal
+    length loses; 0 where a focal length is not observable. A fit can stop short of the best pose, so
+    ``signal_lost`` is an upper bound. Each entry carries the fit's settings (``fit``).
     """
     idx = torch.linspace(0, len(data) - 1, min(pairs, len(data))).round().long()
     target, source = data.images[idx, 0], data.images[idx, 2]
@@ -178,16 +187,19 @@ def focal_landscape(
     with torch.no_grad():
         still = float(photometric_error(source, target).mean())
 
-    def fitted(k: float) -> float:
+    def fitted(k: float) -> tuple[float, float]:
         Kk, T0 = K.clone(), T.clone()
         Kk[:, 0, 0] *= k
         Kk[:, 1, 1] *= k
         T0[:, :2, 3] /= k
         inv_Kk = torch.linalg.inv(Kk)
+        with torch.no_grad():
+            start = float(photometric_error(warp_image(source, depth, Kk, inv_Kk, T0).image, target).mean())
         w = torch.full((len(idx), 3), 1e-6, requires_grad=True)
         t = torch.zeros(len(idx), 3, requires_grad=True)
-        # about 0.1 degree and 0.02 mm per step at first: the offsets a wrong focal length needs are small
-        optimizer = torch.optim.Adam([{"params": [w], "lr": 2e-3}, {"params": [t], "lr": 2e-2}])
+        optimizer = torch.optim.Adam(
+            [{"params": [w], "lr": FOCAL_FIT_LR["rotation"]}, {"params": [t], "lr": FOCAL_FIT_LR["translation"]}]
+        )
         schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, steps)
         for _ in range(steps):
             loss = photometric_error(
@@ -199,13 +211,21 @@ def focal_landscape(
             schedule.step()
         with torch.no_grad():
             T1 = transformation_from_parameters(w, t) @ T0
-            return float(photometric_error(warp_image(source, depth, Kk, inv_Kk, T1).image, target).mean())
+            return float(photometric_error(warp_image(source, depth, Kk, inv_Kk, T1).image, target).mean()), start
 
     losses = {k: fitted(k) for k in sorted({*scales, 1.0})}
-    exact = losses[1.0]
+    exact = losses[1.0][0]
+    fit = {"steps": steps, "pairs": len(idx), "lr": FOCAL_FIT_LR}
     return [
-        {"scale": k, "loss": loss, "still": still, "signal_lost": (loss - exact) / max(still - exact, 1e-12)}
-        for k, loss in losses.items()
+        {
+            "scale": k,
+            "loss": loss,
+            "start_loss": start_loss,
+            "still": still,
+            "signal_lost": (loss - exact) / max(still - exact, 1e-12),
+            "fit": fit,
+        }
+        for k, (loss, start_loss) in losses.items()
     ]
 
 
@@ -434,7 +454,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         for degrees, train_part, _ in draws:
             r = {
                 "draw_rotation_deg_per_frame": degrees,
-                "rotation_deg_per_frame": rotation_deg_per_frame(train_part),
+                "rotation_deg_per_frame": rotation_deg_per_frame(train_part, args.spacing),
                 "landscape": focal_landscape(train_part, tuple(args.focal_scales)),
             }
             result["focal_landscape"].append(r)
@@ -448,7 +468,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             r = intrinsics_true_depth(train_part, held_part, foundation.pose_weights, args.steps, args.lr, args.every)
             r = {
                 "draw_rotation_deg_per_frame": degrees,
-                "rotation_deg_per_frame": rotation_deg_per_frame(train_part),
+                "rotation_deg_per_frame": rotation_deg_per_frame(train_part, args.spacing),
                 **r,
             }
             result["intrinsics_true_depth"].append(r)

@@ -68,3 +68,31 @@ def test_a_focal_length_trades_with_the_lateral_translation_unless_the_camera_tu
     turned = _rotation((0.3, 1.0, 0.0), 4.0)
     difference = (warp(K, _transform(turned, t)) - warp(Kk, _transform(turned, scaled))).abs().mean()
     assert difference > 1e-2, float(difference)
+
+
+def _toy_pairs(bench, turn_degrees: float):
+    """Two frames t whose source t+1 is warped into them exactly (the exact depth, K and pose): L(1) ~ 0."""
+    g = torch.Generator().manual_seed(1)
+    h, w = 24, 32
+    source = torch.rand(2, 3, h, w, generator=g)
+    depth = 2.0 + torch.rand(2, h, w, generator=g)
+    K = _K(28.0, 30.0, 15.0, 12.5).float().expand(2, 4, 4).clone()
+    T = _transform(_rotation((0.3, 1.0, 0.0), turn_degrees), (0.06, -0.04, 0.1)).float().expand(2, 4, 4).clone()
+    target = warp_image(source, depth[:, None], K, torch.linalg.inv(K), T).image
+    images = torch.stack([target, torch.zeros_like(source), source], dim=1)
+    return bench.Triplets(images, depth, torch.stack([torch.eye(4).expand(2, 4, 4), T], dim=1), K)
+
+
+def test_the_focal_landscape_starts_each_scale_at_the_pure_translation_optimum() -> None:
+    bench = load_benchmark("ssl_diagnostics")
+    # no rotation: the start (lateral translation / k) warps as the truth does, so nothing is lost before any fit
+    flat = {e["scale"]: e for e in bench.focal_landscape(_toy_pairs(bench, 0.0), (0.6, 1.67), steps=0)}
+    assert set(flat) == {0.6, 1.0, 1.67} and flat[1.0]["loss"] < 1e-3 < flat[1.0]["still"]
+    assert all(abs(e["signal_lost"]) < 1e-4 and abs(e["loss"] - e["start_loss"]) < 1e-4 for e in flat.values())
+    # a turning camera: the same start loses signal, and the fit of the pose wins part of it back
+    start = {e["scale"]: e for e in bench.focal_landscape(_toy_pairs(bench, 6.0), (0.6,), steps=0)}
+    assert start[0.6]["signal_lost"] > 0.05, start
+    fitted = {e["scale"]: e for e in bench.focal_landscape(_toy_pairs(bench, 6.0), (0.6,), steps=40)}
+    assert fitted[0.6]["start_loss"] == start[0.6]["start_loss"]
+    assert fitted[0.6]["signal_lost"] < 0.5 * start[0.6]["signal_lost"], (fitted, start)
+    assert fitted[0.6]["fit"] == {"steps": 40, "pairs": 2, "lr": bench.FOCAL_FIT_LR}
