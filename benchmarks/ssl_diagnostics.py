@@ -15,12 +15,13 @@ test split) and trains one network at a time with the other quantities set to th
   from Depth Anything's head, or random), the same loss plus EndoDAC's edge-aware smoothness, warped with
   the exact motion. Does self-supervision improve the foundation's depth on this target when the motion
   is right? Reported per N steps: Abs Rel (median-scaled and aligned) on held-out frames of the draw.
-* **intrinsics with the true depth** (``intrinsics_true_depth``): the Pose-Intrinsics net alone, pose and K
-  both learned, each pair warped with its own predicted K (training with learned intrinsics, paper §2), on the
-  draw and on draws of the same domain whose camera turns more (``--rotation``). Under a pure translation a
-  focal length k f with a lateral translation t / k warps every pixel the same way; only rotation tells them
-  apart (Gordon et al. 2019, cited by the paper beside eq. 4). Reported per N steps: the percentage error of
-  fx, fy, cx, cy on held-out pairs, the translation's cosine, the loss, and each draw's measured rotation.
+* **intrinsics with the true depth** (``intrinsics_true_depth`` in the JSON: ``pose_true_depth`` with
+  ``learn_intrinsics``): the Pose-Intrinsics net alone, pose and K both learned, each pair warped with its own
+  predicted K (training with learned intrinsics, paper §2), on the draw and on draws of the same domain whose
+  camera turns more (``--rotation``). Under a pure translation a focal length k f with a lateral translation
+  t / k warps every pixel the same way; only rotation tells them apart (Gordon et al. 2019, cited by the paper
+  beside eq. 4). Reported per N steps: the percentage error of fx, fy, cx, cy on held-out pairs, the
+  translation's cosine and length ratio, the loss, and each draw's measured rotation.
 * **the focal landscape** (``focal_landscape``, ``--only focal``): no network. Per focal scale k, the loss of
   pairs of each draw warped with the exact depth and k fx, k fy, each pair's pose fitted to make up for it:
   the share of the motion's photometric signal a focal length off by k loses (0: not observable).
@@ -145,10 +146,6 @@ def _outputs(net: PoseIntrinsicsNet, images: torch.Tensor):
     return [net(images[:, 1 + j], images[:, 0], source_after_target=after) for j, after in enumerate((False, True))]
 
 
-def _predicted(net: PoseIntrinsicsNet, images: torch.Tensor) -> list[torch.Tensor]:
-    return [out.T for out in _outputs(net, images)]
-
-
 def rotation_deg_per_frame(data: Triplets, spacing: int = 1) -> float:
     """The mean rotation angle of T(t -> t+k) over the triplets, degrees, divided by the frame spacing k (the
     rotation is what makes the focal length observable)."""
@@ -229,51 +226,23 @@ def focal_landscape(
     ]
 
 
-def intrinsics_true_depth(
-    data: Triplets, held: Triplets, encoder: Optional[Path], steps: int, lr: float, every: int
-) -> dict[str, Any]:
-    """Train the Pose-Intrinsics net alone, pose *and* K, warping with the exact depth; the curve of its K error.
-
-    The project's pose settings (temporal input order, output x 0.01); each pair warps with the K predicted for
-    it, as in training with learned intrinsics. Reported: the percentage error of the mean predicted K on the
-    held-out pairs, and the translation's cosine to the true one.
-    """
-    unit = NETWORK_MEDIAN_DEPTH / float(data.depth.median())
-    torch.manual_seed(0)
-    net = PoseIntrinsicsNet(encoder_weights=encoder, input_order="temporal", pose_scale=1e-2)
-    optimizer = torch.optim.AdamW(net.parameters(), lr=lr)
-    generator = torch.Generator().manual_seed(0)
-    curve, losses, start = [], [], time.perf_counter()
-
-    def probe(step: int) -> None:
-        net.eval()
-        with torch.no_grad():
-            outs = _outputs(net, held.images)
-            K = torch.cat([out.K for out in outs]).mean(0)
-            cosine = F.cosine_similarity(outs[1].T[:, :3, 3], held.T[:, 1, :3, 3], dim=1).mean()
-        curve.append({"step": step, "error_pct": intrinsics_percentage_error(K, held.K[0]), "cosine": float(cosine)})
-        net.train()
-
-    probe(0)
-    for step in range(1, steps + 1):
-        idx = torch.randint(0, len(data), (4,), generator=generator)
-        x = data.images[idx]
-        outs = _outputs(net, x)
-        loss = _min_reprojection(x, data.depth[idx, None] * unit, [o.K for o in outs], [o.T for o in outs]).mean()
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(float(loss.detach()))
-        if step % every == 0 or step == steps:
-            probe(step)
-            curve[-1]["loss"] = float(np.mean(losses[-every:]))
-    return {"curve": curve, "seconds": time.perf_counter() - start}
-
-
 def pose_true_depth(
-    data: Triplets, held: Triplets, encoder: Optional[Path], order: str, scale: float, steps: int, lr: float, every: int
+    data: Triplets,
+    held: Triplets,
+    encoder: Optional[Path],
+    order: str,
+    scale: float,
+    steps: int,
+    lr: float,
+    every: int,
+    learn_intrinsics: bool = False,
 ) -> dict[str, Any]:
-    """Train the Pose-Intrinsics net alone, warping with the exact depth and K; the curve of its motion."""
+    """Train the Pose-Intrinsics net alone, warping with the exact depth; the curve of its motion.
+
+    The warp uses the exact K, or with ``learn_intrinsics`` the K the net predicts for each pair (training with
+    learned intrinsics, paper §2), and the curve then also carries the percentage error of the mean predicted K on
+    the held-out pairs (``error_pct``).
+    """
     unit = NETWORK_MEDIAN_DEPTH / float(data.depth.median())
     torch.manual_seed(0)
     net = PoseIntrinsicsNet(encoder_weights=encoder, input_order=order, pose_scale=scale)
@@ -284,18 +253,22 @@ def pose_true_depth(
     def probe(step: int) -> None:
         net.eval()
         with torch.no_grad():
-            T = _predicted(net, held.images)[1]  # t -> t+k
-            predicted, true = T[:, :3, 3], held.T[:, 1, :3, 3] * unit
+            outs = _outputs(net, held.images)
+            predicted, true = outs[1].T[:, :3, 3], held.T[:, 1, :3, 3] * unit  # t -> t+k
             cosine = F.cosine_similarity(predicted, true, dim=1).mean()
             ratio = (predicted.norm(dim=1) / true.norm(dim=1)).median()
         curve.append({"step": step, "cosine": float(cosine), "length_ratio": float(ratio)})
+        if learn_intrinsics:
+            curve[-1]["error_pct"] = intrinsics_percentage_error(torch.cat([o.K for o in outs]).mean(0), held.K[0])
         net.train()
 
     probe(0)
     for step in range(1, steps + 1):
         idx = torch.randint(0, len(data), (4,), generator=generator)
         x = data.images[idx]
-        loss = _min_reprojection(x, data.depth[idx, None] * unit, data.K[idx], _predicted(net, x)).mean()
+        outs = _outputs(net, x)
+        K = [o.K for o in outs] if learn_intrinsics else data.K[idx]
+        loss = _min_reprojection(x, data.depth[idx, None] * unit, K, [o.T for o in outs]).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -465,7 +438,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.only in (None, "intrinsics"):
         result["intrinsics_true_depth"] = []
         for degrees, train_part, held_part in draws:
-            r = intrinsics_true_depth(train_part, held_part, foundation.pose_weights, args.steps, args.lr, args.every)
+            # the project's pose settings (temporal input order, output x 0.01)
+            r = pose_true_depth(
+                train_part, held_part, foundation.pose_weights, "temporal", 1e-2, args.steps, args.lr, args.every,
+                learn_intrinsics=True,
+            )  # fmt: skip
             r = {
                 "draw_rotation_deg_per_frame": degrees,
                 "rotation_deg_per_frame": rotation_deg_per_frame(train_part, args.spacing),
