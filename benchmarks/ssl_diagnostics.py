@@ -26,6 +26,14 @@ test split) and trains one network at a time with the other quantities set to th
   pairs of each draw warped with the exact depth and k fx, k fy, each pair's pose fitted to make up for it:
   the share of the motion's photometric signal a focal length off by k loses (0: not observable).
 
+* **the photometric basin** (``pose_basin``, ``--only basin``): no network. Each pair's 6-DoF pose fitted by Adam
+  from a still camera, warping with the exact depth and K: does plain descent on the photometric loss reach the true
+  motion at this spacing? Once on the loss at the training resolution (what the recipe trains on: each scale's depth
+  upsampled to it, monodepth2), once averaged over four image scales, the images and K downsampled to each
+  (monodepth v1 / SfMLearner's multi-scale loss: a displacement of n pixels is n / 2^s at scale s). Reported: the
+  loss of a still camera, of the true motion and of the fit, and the fit's translation cosine, length ratio and
+  rotation beside the truth's, per spacing (``--spacings``).
+
 Depth is in the network's units for the pose diagnostic: the exact depth times one global factor that
 puts its median at 0.2, the depth of a sigmoid output of 0.5 under the recipe's 0.1-150 range, so the
 translation the pose net must output is as large as in training.
@@ -57,6 +65,7 @@ from endodac_recipe.objective import (
     normalise_disparity,
     observability,
     photometric_error,
+    transformation_from_parameters,
     warp_image,
 )
 from experiment import Triplets, load_triplets
@@ -72,19 +81,39 @@ ROTATED_PERIODS = (30.0, 90.0)
 
 
 def _min_reprojection(
-    images: torch.Tensor, depth: torch.Tensor, K: torch.Tensor | list[torch.Tensor], transforms: list[torch.Tensor]
-):
-    """Per-pixel minimum over the two sources of the photometric error (paper eq. 5); (B, 1, H, W).
+    images: torch.Tensor,
+    depth: torch.Tensor,
+    K: torch.Tensor | list[torch.Tensor],
+    transforms: list[torch.Tensor],
+    scales: int = 1,
+) -> torch.Tensor:
+    """Per-pixel minimum over the two sources of the photometric error (paper eq. 5), averaged over the pixels;
+    (B,) per triplet. With ``scales`` > 1 the mean of that over the image scales (:func:`_downsampled`).
 
     ``K``: one (B, 4, 4) intrinsics for both sources, or one per source (what the Pose-Intrinsics net predicts
     for each pair).
     """
     Ks = K if isinstance(K, list) else [K] * len(transforms)
-    errors = [
-        photometric_error(warp_image(images[:, 1 + j], depth, Kj, torch.linalg.inv(Kj), T).image, images[:, 0])
-        for j, (Kj, T) in enumerate(zip(Ks, transforms))
-    ]
-    return torch.cat(errors, 1).min(1, keepdim=True).values
+    total = 0.0
+    for s in range(scales):
+        errors = []
+        for j, (Kj, T) in enumerate(zip(Ks, transforms)):
+            source, target, d, Ksj = _downsampled(s, images[:, 1 + j], images[:, 0], depth, Kj)
+            errors.append(photometric_error(warp_image(source, d, Ksj, torch.linalg.inv(Ksj), T).image, target))
+        total = total + torch.cat(errors, 1).min(1).values.mean(dim=(1, 2))
+    return total / scales
+
+
+def _downsampled(scale: int, *images_and_K: torch.Tensor) -> list[torch.Tensor]:
+    """Images (and depth) area-downsampled by 2^scale, and the (B, 4, 4) K last with its first two rows divided by
+    2^scale (monodepth2's scaling of K): one scale of monodepth v1 / SfMLearner's multi-scale loss."""
+    f = 2**scale
+    *images, K = images_and_K
+    if f == 1:
+        return [*images, K]
+    Ks = K.clone()
+    Ks[:, :2] /= f
+    return [*(F.avg_pool2d(x, f) for x in images), Ks]
 
 
 def _outputs(net: PoseIntrinsicsNet, images: torch.Tensor):
@@ -131,8 +160,12 @@ def pose_true_depth(
     lr: float,
     every: int,
     learn_intrinsics: bool = False,
+    image_scales: int = 1,
 ) -> dict[str, Any]:
     """Train the Pose-Intrinsics net alone, warping with the exact depth; the curve of its motion.
+
+    ``image_scales`` > 1: the loss averaged over that many image scales (:func:`_downsampled`, monodepth v1's
+    multi-scale loss) instead of the training resolution's alone.
 
     The warp uses the exact K, or with ``learn_intrinsics`` the K the net predicts for each pair (training with
     learned intrinsics, paper §2), and the curve then also carries the percentage error of the mean predicted K on
@@ -163,7 +196,7 @@ def pose_true_depth(
         x = data.images[idx]
         outs = _outputs(net, x)
         K = [o.K for o in outs] if learn_intrinsics else data.K[idx]
-        loss = _min_reprojection(x, data.depth[idx, None] * unit, K, [o.T for o in outs]).mean()
+        loss = _min_reprojection(x, data.depth[idx, None] * unit, K, [o.T for o in outs], image_scales).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -171,7 +204,67 @@ def pose_true_depth(
         if step % every == 0 or step == steps:
             probe(step)
             curve[-1]["loss"] = float(np.mean(losses[-every:]))
-    return {"order": order, "pose_scale": scale, "curve": curve, "seconds": time.perf_counter() - start}
+    result = {"order": order, "pose_scale": scale, "curve": curve, "seconds": time.perf_counter() - start}
+    return result if image_scales == 1 else {**result, "image_scales": image_scales}
+
+
+#: The photometric-basin fit (:func:`pose_basin`): pairs, Adam steps, and the rotation's learning rate (rad); the
+#: translation's is this share of the mean true translation's length per step, so it does not depend on the units.
+BASIN_PAIRS, BASIN_STEPS, BASIN_ROTATION_LR, BASIN_TRANSLATION_LR_SHARE = 16, 300, 2e-3, 2e-2
+#: The image scales :func:`pose_basin` averages over with ``pyramid`` (scale s: 1 / 2^s of the frame).
+BASIN_SCALES = 4
+
+
+def _photometric_at_scales(source, target, depth, K, T, scales: int) -> torch.Tensor:
+    """The mean photometric error of ``source`` warped with ``T`` onto ``target``, per pair (B,), averaged over
+    ``scales`` image scales (:func:`_downsampled`)."""
+    total = 0.0
+    for s in range(scales):
+        src, tgt, d, Ks = _downsampled(s, source, target, depth, K)
+        total = total + photometric_error(warp_image(src, d, Ks, torch.linalg.inv(Ks), T).image, tgt).mean(
+            dim=(1, 2, 3)
+        )
+    return total / scales
+
+
+def pose_basin(data: Triplets, pyramid: bool) -> dict[str, float]:
+    """Fit each of :data:`BASIN_PAIRS` evenly spread pairs (t, t+k)'s pose from a still camera by Adam on the
+    photometric loss, warping with the exact depth and K (at the training resolution, or averaged over
+    :data:`BASIN_SCALES` scales with ``pyramid``); the fit against the truth, scored at the training resolution."""
+    idx = torch.linspace(0, len(data) - 1, min(BASIN_PAIRS, len(data))).round().long()
+    target, source, depth, K, truth = data.images[idx, 0], data.images[idx, 2], data.depth[idx, None], data.K[idx], \
+        data.T[idx, 1]  # fmt: skip
+    scales = BASIN_SCALES if pyramid else 1
+
+    def scored(T: torch.Tensor) -> float:
+        return float(_photometric_at_scales(source, target, depth, K, T, 1).mean())
+
+    w = torch.full((len(idx), 3), 1e-6, requires_grad=True)
+    t = torch.zeros(len(idx), 3, requires_grad=True)
+    length = float(truth[:, :3, 3].norm(dim=1).mean())
+    optimizer = torch.optim.Adam(
+        [{"params": [w], "lr": BASIN_ROTATION_LR}, {"params": [t], "lr": BASIN_TRANSLATION_LR_SHARE * length}]
+    )
+    for _ in range(BASIN_STEPS):
+        loss = _photometric_at_scales(source, target, depth, K, transformation_from_parameters(w, t), scales).mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        fit = transformation_from_parameters(w, t)
+        still = torch.eye(4).expand_as(truth)
+        return {
+            "pyramid": pyramid,
+            "pairs": len(idx),
+            "steps": BASIN_STEPS,
+            "loss_still": scored(still),
+            "loss_truth": scored(truth),
+            "loss_fit": scored(fit),
+            "cosine": float(F.cosine_similarity(fit[:, :3, 3], truth[:, :3, 3], dim=1).mean()),
+            "length_ratio": float((fit[:, :3, 3].norm(dim=1) / truth[:, :3, 3].norm(dim=1)).median()),
+            "rotation_deg": float(observability.rotation_deg(fit).mean()),
+            "true_rotation_deg": float(observability.rotation_deg(truth).mean()),
+        }
 
 
 def _depth_scores(model, held: Triplets) -> dict[str, float]:
@@ -275,7 +368,22 @@ def main(argv: Optional[list[str]] = None) -> int:
         default=[0.6, 0.75, 0.9, 1.1, 1.33, 1.67],
         help="focal landscape: the focal-length scales k tried (1 is always added)",
     )
-    parser.add_argument("--only", choices=("pose", "depth", "intrinsics", "focal"), default=None)
+    parser.add_argument("--only", choices=("pose", "depth", "intrinsics", "focal", "basin"), default=None)
+    parser.add_argument(
+        "--pose-settings",
+        nargs="+",
+        default=["source_target:1e-3", "temporal:1e-2", "temporal:1e-3", "source_target:1e-2"],
+        help="pose diagnostic: the nets trained, each ORDER:SCALE (input order, output scale)",
+    )
+    parser.add_argument(
+        "--image-scales",
+        type=int,
+        default=1,
+        help="pose diagnostic: the loss averaged over this many image scales (1: the training resolution's alone)",
+    )
+    parser.add_argument(
+        "--spacings", type=int, nargs="+", default=[1, 3, 6], help="photometric basin: the frame spacings fitted"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     foundation = read_foundation(args.tables / "foundation")
@@ -286,12 +394,24 @@ def main(argv: Optional[list[str]] = None) -> int:
         "target", num_frames=args.frames, width=f.width, height=f.height, seed=DRAW_SEED, scene_points="all"
     )
     root = ensure_synthetic_dataset(args.tables / "diagnostic_draw", config)
+    if args.only == "basin":  # no network, no --spacing: one fit per spacing and loss
+        result: dict[str, Any] = {"pose_basin": []}
+        for spacing in args.spacings:
+            data = load_triplets(root, config, spacing, f.height, f.width).split()[0]
+            for pyramid in (False, True):
+                r = {"spacing": spacing, **pose_basin(data, pyramid)}
+                result["pose_basin"].append(r)
+                print("pose_basin " + json.dumps(r), flush=True)
+        return _write(result, args.json)
     data, held = load_triplets(root, config, args.spacing, f.height, f.width).split()
-    result: dict[str, Any] = {"spacing": args.spacing, "steps": args.steps, "lr": args.lr, "frames": len(data)}
+    result = {"spacing": args.spacing, "steps": args.steps, "lr": args.lr, "frames": len(data)}
     if args.only in (None, "pose"):
         result["pose_true_depth"] = []
-        for order, scale in (("source_target", 1e-3), ("temporal", 1e-2), ("temporal", 1e-3), ("source_target", 1e-2)):
-            r = pose_true_depth(data, held, foundation.pose_weights, order, scale, args.steps, args.lr, args.every)
+        for order, scale in [(o, float(x)) for o, x in (setting.split(":") for setting in args.pose_settings)]:
+            r = pose_true_depth(
+                data, held, foundation.pose_weights, order, scale, args.steps, args.lr, args.every,
+                image_scales=args.image_scales,
+            )  # fmt: skip
             result["pose_true_depth"].append(r)
             print(f"pose_true_depth {order} x{scale:g}: " + json.dumps(r["curve"]), flush=True)
     if args.only in (None, "depth"):
@@ -348,9 +468,13 @@ def main(argv: Optional[list[str]] = None) -> int:
                 f"intrinsics_true_depth {r['rotation_deg_per_frame']:.2f} deg/frame: " + json.dumps(r["curve"]),
                 flush=True,
             )
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return _write(result, args.json)
+
+
+def _write(result: dict[str, Any], path: Optional[Path]) -> int:
+    if path:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 
