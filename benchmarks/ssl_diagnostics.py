@@ -86,9 +86,12 @@ def _min_reprojection(
     K: torch.Tensor | list[torch.Tensor],
     transforms: list[torch.Tensor],
     scales: int = 1,
+    after_warp: bool = False,
 ) -> torch.Tensor:
     """Per-pixel minimum over the two sources of the photometric error (paper eq. 5), averaged over the pixels;
-    (B,) per triplet. With ``scales`` > 1 the mean of that over the image scales (:func:`_downsampled`).
+    (B,) per triplet. With ``scales`` > 1 the mean of that over the image scales (:func:`_downsampled`), or with
+    ``after_warp`` over the full-resolution warp and target area-downsampled by 2^s (the training step's
+    ``--multiscale-loss downsampled``).
 
     ``K``: one (B, 4, 4) intrinsics for both sources, or one per source (what the Pose-Intrinsics net predicts
     for each pair).
@@ -98,6 +101,10 @@ def _min_reprojection(
     for s in range(scales):
         errors = []
         for j, (Kj, T) in enumerate(zip(Ks, transforms)):
+            if after_warp:
+                warped = warp_image(images[:, 1 + j], depth, Kj, torch.linalg.inv(Kj), T).image
+                errors.append(photometric_error(*_downsampled(s, warped, images[:, 0], Kj)[:2]))
+                continue
             source, target, d, Ksj = _downsampled(s, images[:, 1 + j], images[:, 0], depth, Kj)
             errors.append(photometric_error(warp_image(source, d, Ksj, torch.linalg.inv(Ksj), T).image, target))
         total = total + torch.cat(errors, 1).min(1).values.mean(dim=(1, 2))
@@ -161,11 +168,13 @@ def pose_true_depth(
     every: int,
     learn_intrinsics: bool = False,
     image_scales: int = 1,
+    after_warp: bool = False,
 ) -> dict[str, Any]:
     """Train the Pose-Intrinsics net alone, warping with the exact depth; the curve of its motion.
 
     ``image_scales`` > 1: the loss averaged over that many image scales (:func:`_downsampled`, monodepth v1's
-    multi-scale loss) instead of the training resolution's alone.
+    multi-scale loss) instead of the training resolution's alone; ``after_warp``: the full-resolution warp
+    downsampled instead (:func:`_min_reprojection`).
 
     The warp uses the exact K, or with ``learn_intrinsics`` the K the net predicts for each pair (training with
     learned intrinsics, paper §2), and the curve then also carries the percentage error of the mean predicted K on
@@ -196,7 +205,9 @@ def pose_true_depth(
         x = data.images[idx]
         outs = _outputs(net, x)
         K = [o.K for o in outs] if learn_intrinsics else data.K[idx]
-        loss = _min_reprojection(x, data.depth[idx, None] * unit, K, [o.T for o in outs], image_scales).mean()
+        loss = _min_reprojection(
+            x, data.depth[idx, None] * unit, K, [o.T for o in outs], image_scales, after_warp
+        ).mean()
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -205,7 +216,9 @@ def pose_true_depth(
             probe(step)
             curve[-1]["loss"] = float(np.mean(losses[-every:]))
     result = {"order": order, "pose_scale": scale, "curve": curve, "seconds": time.perf_counter() - start}
-    return result if image_scales == 1 else {**result, "image_scales": image_scales}
+    if image_scales > 1:
+        result.update(image_scales=image_scales, after_warp=after_warp)
+    return result
 
 
 #: The photometric-basin fit (:func:`pose_basin`): pairs, Adam steps, and the rotation's learning rate (rad); the
@@ -382,6 +395,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         help="pose diagnostic: the loss averaged over this many image scales (1: the training resolution's alone)",
     )
     parser.add_argument(
+        "--after-warp",
+        action="store_true",
+        help="pose diagnostic with --image-scales: downsample the full-resolution warp, not the images before it",
+    )
+    parser.add_argument(
         "--spacings", type=int, nargs="+", default=[1, 3, 6], help="photometric basin: the frame spacings fitted"
     )
     parser.add_argument("--json", type=Path, default=None)
@@ -410,7 +428,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         for order, scale in [(o, float(x)) for o, x in (setting.split(":") for setting in args.pose_settings)]:
             r = pose_true_depth(
                 data, held, foundation.pose_weights, order, scale, args.steps, args.lr, args.every,
-                image_scales=args.image_scales,
+                image_scales=args.image_scales, after_warp=args.after_warp,
             )  # fmt: skip
             result["pose_true_depth"].append(r)
             print(f"pose_true_depth {order} x{scale:g}: " + json.dumps(r["curve"]), flush=True)
