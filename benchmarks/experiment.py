@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from endodac_recipe.artifacts import model_of_run
-from endodac_recipe.config import TrainConfig
+from endodac_recipe.config import ADAPTED_STARTS, TrainConfig
+from endodac_recipe.config import DECODER_LR_SHARE as RECIPE_DECODER_LR_SHARE
 from endodac_recipe.data import (
     ScaredDepthEvalDataset,
     SyntheticConfig,
@@ -64,17 +65,12 @@ __all__ = [
 #: "What changed since the 60-step table" (2026-12-21) and "Why the lighting modules collapsed the depth, and what
 #: changed" (2026-12-22); listed in docs/fidelity.md): decoders from Depth Anything's head, temporal
 #: pose pairs, pose output x 0.01, the appearance flow from zero heads trained only on the registration.
-ADAPTED: dict[str, Any] = dict(
-    decoder_init="depth-anything",
-    pose_input_order="temporal",
-    pose_scale=1e-2,
-    appearance_flow_init="zero",
-    appearance_flow_loss="registration",
-)
+#: Since the cpu table (2026-12-24) they are the recipe's own defaults (``endodac_recipe.config.ADAPTED_STARTS``).
+ADAPTED: dict[str, Any] = dict(ADAPTED_STARTS)
 #: The adapted rows' decoders train at this share of the preset's learning rate (``--decoder-lr``; chosen on the
 #: target's validation split: benchmarks/README.md, the section "... with the decoders at 1/100 of the lr (2026-12-22)"); the paper's row at the
 #: preset's rate, one parameter group, as the paper.
-DECODER_LR_SHARE = 0.01
+DECODER_LR_SHARE = RECIPE_DECODER_LR_SHARE
 #: EndoDAC as its paper and reference code set it up (random decoders, [source, target] pose pairs, pose output x
 #: 0.001, the appearance flow from random heads and every loss term, one learning rate).
 PAPER_STARTS: dict[str, Any] = dict(

@@ -205,7 +205,7 @@ def test_decoder_lr_gives_the_four_decoders_a_group_of_their_own(tmp_path, adapt
     """``--decoder-lr``: the decoders conv_depth_1..4 (PEFT's trained copies, or the modules themselves in full
     fine-tuning) and nothing else step at their own rate; without it there is one group, as before."""
     options = dict(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=False, adapter=adapter)
-    config = quickstart_config(**options, lr=1e-5, weight_decay=0.0, warmup_steps=10)
+    config = quickstart_config(**options, lr=1e-5, weight_decay=0.0, warmup_steps=10, decoder_lr=0.0)
     system = build_system(config)
     assert len(build_optimizers(system, config.optimisation)[0].param_groups) == 1
     config = config.with_options(decoder_lr=1e-3)

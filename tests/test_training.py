@@ -22,7 +22,7 @@ from endodac_recipe.data.errors import DataError
 from endodac_recipe.run_folder import RunFolder as RunFiles
 from endodac_recipe.training.optimisers import fused_adamw_runs_on
 from endodac_recipe.training.system import build_system
-from endodac_recipe.training.trainer import TrainingDivergedError, train
+from endodac_recipe.training.trainer import Trainer, TrainingDivergedError, train
 from recipe_fixtures import (
     TINY_SYNTHETIC,
     CommandResult,
@@ -42,8 +42,14 @@ def data(tmp_path_factory) -> Path:
 
 
 def _initial_state(config: TrainConfig) -> dict[str, torch.Tensor]:
-    system = build_system(config.with_options(resume=False))
-    return {k: v.detach().clone() for k, v in system.state_dict().items()}
+    """The networks as a run of ``config`` starts (warm-started decoders included), from a run folder beside it."""
+    root = Path(config.run.output_dir)
+    trainer = Trainer(
+        config.with_options(resume=False, output_dir=str(root.with_name(root.name + "-start"))), quiet=True
+    )
+    state = {k: v.detach().clone() for k, v in trainer.system.state_dict().items()}
+    trainer.finish()
+    return state
 
 
 def _group(name: str) -> str:
@@ -89,15 +95,18 @@ def test_one_step_changes_exactly_what_the_phase_trains(data: Path, tmp_path: Pa
         # B starts at 0, so A gets no gradient at the first step: A is checked in the resume test instead.
         if group == "A":
             continue
-        assert changed[group] == {True} or (group == "neck" and True in changed[group]), (
-            f"{phase}: {group} did not train"
-        )
+        # The ConvNeck blocks and (the measured starts) the appearance-flow heads start at zero, so at the first step
+        # only their last layers get a gradient.
+        partly = group == "neck" or (group == "transform" and config.model.appearance_flow_init == "zero")
+        assert changed[group] == {True} or (partly and True in changed[group]), f"{phase}: {group} did not train"
     for group in frozen:
         assert changed[group] == {False}, f"{phase}: {group} changed but is frozen"
 
 
 def test_the_appearance_flow_starts_at_its_step_and_a_resume_keeps_the_schedule(data: Path, tmp_path: Path) -> None:
-    steps = dict(max_steps=3, warmup_steps=5, appearance_flow_start=2)
+    # the heads at PyTorch's default init, the paper's: zero heads (the measured starts) leave R = I_0 at the first step
+    # the flow is on too, and the test reads the start from R moving
+    steps = dict(max_steps=3, warmup_steps=5, appearance_flow_start=2, appearance_flow_init="default")
     config = tiny_config(data, tmp_path / "run", **steps)
     before = _initial_state(config)
     held = train(config, stop_after=2, quiet=True)
@@ -391,7 +400,9 @@ def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_p
     assert depth["constant_depth_floor"] == pytest.approx(floor, rel=1e-9, abs=1e-12)
     assert "| constant depth floor, synthetic (test) | " + f"{floor['abs_rel']:.3f}" in (run / "metrics.md").read_text()
     assert RANDOM_WEIGHTS_NOTE in first.stdout and RANDOM_WEIGHTS_NOTE in (run / "metrics.md").read_text()
-    assert json.loads((run / "training_summary.json").read_text())["note"] == RANDOM_WEIGHTS_NOTE
+    summary = json.loads((run / "training_summary.json").read_text())
+    assert summary["note"] == RANDOM_WEIGHTS_NOTE
+    assert summary["starts"] == "adapted" and "starts: adapted (the measured starts" in first.stdout
     exported = json.loads((run / "export" / "endodac_export.json").read_text())["adapters"]["default"]
     assert exported["intrinsics"] is not None and len(exported["intrinsics"]) == 4
     again = _cli("--output-dir", str(run), "--resume", "--max-steps", "3", cwd=tmp_path)

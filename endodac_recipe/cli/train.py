@@ -2,8 +2,9 @@
 
 With no arguments it uses the quickstart preset: the built-in synthetic endoscopy data (generated on first
 use) with a small ViT-S DepthNet at 96×128, about 3 minutes on a 2-core CPU; it evaluates on the synthetic test
-split and exports the adapter. ``--preset paper`` starts from the paper's settings instead (the default for
-other data and with ``--config``). ``--config run.yaml`` and one flag per option override the preset; the
+split and exports the adapter. Other data and ``--config`` start from ``--preset adapted``: the paper's sizes with
+the starts measured to train on the synthetic testbed (docs/fidelity.md); ``--preset paper`` is the paper's settings
+exactly. ``--config run.yaml`` and one flag per option override the preset; the
 resolved config is saved as ``<output-dir>/config.yaml``. Multi-process: ``accelerate launch --num_processes 2
 -m endodac_recipe.train ...`` (the batch is split across processes).
 """
@@ -32,8 +33,10 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
     parser.add_argument(
         "--preset",
         choices=list(PRESETS),
-        help="Where the options start: quickstart (synthetic data, ViT-S, 60 steps) or paper (the paper's settings). "
-        "Default: quickstart for synthetic data without --config, else paper.",
+        help="Where the options start: quickstart (synthetic data, ViT-S, 60 steps), adapted (the paper's sizes with "
+        "the measured starts) or paper (the paper's settings exactly). Both but paper start from the measured "
+        "starts (warm decoders at lr / 100, temporal pose pairs, pose x 0.01, appearance flow from zero). Default: "
+        "quickstart for synthetic data without --config, else adapted.",
     )
     parser.add_argument("--config", help="YAML file of options (over the preset; flags given here override it).")
     add_config_arguments(parser)

@@ -129,9 +129,27 @@ class TrainConfig:
         return Path(self.run.output_dir)
 
 
+#: The starts measured to train on the synthetic testbed where the paper's do not (``benchmarks/README.md``, "What
+#: changed since the 60-step table" and "Why the lighting modules collapsed the depth"; the cpu table,
+#: ``benchmarks/results/paper_tables.json``; each listed with its measurement in ``docs/fidelity.md``): the
+#: decoders from Depth Anything's own head, temporal pose pairs, the pose output x 0.01, the appearance flow from zero
+#: heads trained only on matching the registered source, and the warm decoders at :data:`DECODER_LR_SHARE` of
+#: ``--lr``. The ``quickstart`` and ``adapted`` presets start from them; ``paper`` (the dataclass defaults) does not.
+ADAPTED_STARTS: dict[str, Any] = dict(
+    decoder_init="depth-anything",
+    pose_input_order="temporal",
+    pose_scale=1e-2,
+    appearance_flow_init="zero",
+    appearance_flow_loss="registration",
+)
+#: The warm decoders' learning rate as a share of ``--lr`` in the presets with :data:`ADAPTED_STARTS` (``--decoder-lr``
+#: is that rate unless YAML or a flag gives it; chosen on the target's validation split, ``benchmarks/README.md``).
+DECODER_LR_SHARE = 0.01
+
 #: Where a run's options start before YAML and flags override them (``--preset``). The dataclass defaults are
-#: the paper's; the quickstart is synthetic endoscopy, ViT-S, 96×128, about 3 minutes on 2 CPU cores
-#: (benchmarks/README.md, "The default job").
+#: the paper's (``paper``); ``adapted`` is the paper's sizes with :data:`ADAPTED_STARTS`, the default for any data
+#: but the built-in synthetic set and with ``--config``; the quickstart is synthetic endoscopy, ViT-S, 96×128, about
+#: 3 minutes on 2 CPU cores (benchmarks/README.md, "The default job"), with :data:`ADAPTED_STARTS` too.
 PRESETS: dict[str, dict[str, Any]] = {
     "quickstart": dict(
         data="synthetic",
@@ -146,19 +164,61 @@ PRESETS: dict[str, dict[str, Any]] = {
         flow_lr=2e-4,
         checkpoint_every=1000,
         log_every=10,
+        **ADAPTED_STARTS,
     ),
+    "adapted": dict(ADAPTED_STARTS),
     "paper": {},
 }
+#: The presets whose warm decoders train at :data:`DECODER_LR_SHARE` of ``--lr``.
+ADAPTED_PRESETS = ("quickstart", "adapted")
 #: What each preset is, in the line ``train`` prints.
 PRESET_SUMMARIES: dict[str, str] = {
-    "quickstart": "built-in synthetic endoscopy, ViT-S DepthNet at 96×128, 60 steps (about 3 minutes on a 2-core CPU)",
-    "paper": "the paper's settings: ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps",
+    "quickstart": "built-in synthetic endoscopy, ViT-S DepthNet at 96×128, 60 steps (about 3 minutes on a 2-core CPU), "
+    "the measured starts (warm decoders at lr / 100, temporal pose pairs, pose x 0.01, appearance flow from zero)",
+    "adapted": "the paper's sizes (ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps) with the "
+    "measured starts (warm decoders at lr / 100, temporal pose pairs, pose x 0.01, appearance flow from zero)",
+    "paper": "the paper's settings exactly: ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps, "
+    "random decoders, [source, target] pose pairs, pose x 0.001, appearance flow from random heads",
 }
+
+
+#: What each value of :func:`starts_of` means, in the summary ``train`` prints.
+STARTS_SUMMARIES: dict[str, str] = {
+    "adapted": "adapted (the measured starts: warm decoders at their own rate, temporal pose pairs, pose x 0.01, "
+    "appearance flow from zero; docs/fidelity.md)",
+    "paper": "the paper's (random decoders, one learning rate, [source, target] pose pairs, pose x 0.001, "
+    "appearance flow from random heads)",
+    "mixed": "mixed (some of the measured starts, some of the paper's: see config.yaml)",
+}
+
+
+def starts_of(config: "TrainConfig") -> str:
+    """Which starts a run's options are: ``"adapted"`` (:data:`ADAPTED_STARTS`, the decoders at their own rate),
+    ``"paper"`` (the paper's, one learning rate), else ``"mixed"`` (some of each; the training summary says it)."""
+    flat = config.flat()
+    paper = {name: option_field(name).default for name in (*ADAPTED_STARTS, "decoder_lr")}
+    if all(flat[name] == value for name, value in ADAPTED_STARTS.items()) and flat["decoder_lr"] > 0:
+        return "adapted"
+    if all(flat[name] == value for name, value in paper.items()):
+        return "paper"
+    return "mixed"
+
+
+def with_decoder_lr(values: dict[str, Any], preset: str) -> dict[str, Any]:
+    """``values`` (flat options) with ``decoder_lr`` at :data:`DECODER_LR_SHARE` of ``lr`` where ``preset`` starts
+    from :data:`ADAPTED_STARTS` and ``values`` give no ``decoder_lr``."""
+    if preset not in ADAPTED_PRESETS or "decoder_lr" in values:
+        return values
+    lr = values.get("lr", option_field("lr").default)
+    if not isinstance(lr, (int, float)) or isinstance(lr, bool):
+        return values  # a wrong type: TrainConfig.from_dict names it
+    return {**values, "decoder_lr": float(f"{float(lr) * DECODER_LR_SHARE:.6g}")}
 
 
 def quickstart_config(**overrides: Any) -> TrainConfig:
-    """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 96×128, 60 steps."""
-    return TrainConfig.from_dict({**PRESETS["quickstart"], **overrides})
+    """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 96×128, 60 steps, the
+    measured starts (:data:`ADAPTED_STARTS`, the decoders at :data:`DECODER_LR_SHARE` of ``lr``)."""
+    return TrainConfig.from_dict(with_decoder_lr({**PRESETS["quickstart"], **overrides}, "quickstart"))
 
 
 # ------------------------------------------------------------------------------- command line
@@ -212,8 +272,10 @@ def config_from_arguments(args: argparse.Namespace) -> TrainConfig:
 def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
     """Resolve the options: a preset, then ``--config`` YAML, then flags; returns the config and where it started.
 
-    The preset is ``--preset``, else ``paper`` with ``--config``, else ``quickstart`` for synthetic data (the
-    no-argument run) and ``paper`` for any other data. ``--resume`` of a run folder without ``--config``
+    The preset is ``--preset``, else ``adapted`` with ``--config``, else ``quickstart`` for synthetic data (the
+    no-argument run) and ``adapted`` for any other data; ``--preset paper`` is the paper's settings exactly. In the
+    presets with :data:`ADAPTED_STARTS`, ``--decoder-lr`` is :data:`DECODER_LR_SHARE` of ``--lr`` unless YAML or a
+    flag gives it. ``--resume`` of a run folder without ``--config``
     starts from the run's own ``config.yaml`` (flat as written before the groups, or by group) instead
     (returned as ``"resume"``).
     """
@@ -232,11 +294,17 @@ def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
                 raise ValueError(f"--preset {preset} with --resume: a resumed run keeps its own options ({saved}).")
             return TrainConfig.from_dict({**flatten_options(read_options(saved)), **given}), "resume"
     if preset is None:
-        preset = "paper" if config_file or given.get("data", "synthetic") != "synthetic" else "quickstart"
+        preset = "adapted" if config_file or given.get("data", "synthetic") != "synthetic" else "quickstart"
     values = dict(PRESETS[preset])
     if config_file:
         try:
-            return TrainConfig.from_dict({**values, **flatten_options(read_options(config_file)), **given}), preset
+            values.update(flatten_options(read_options(config_file)))
         except OptionTypeError as error:
             raise OptionTypeError(f"{config_file}: {error}") from None
-    return TrainConfig.from_dict({**values, **given}), preset
+    values.update(given)
+    if not config_file:
+        return TrainConfig.from_dict(with_decoder_lr(values, preset)), preset
+    try:
+        return TrainConfig.from_dict(with_decoder_lr(values, preset)), preset
+    except OptionTypeError as error:
+        raise OptionTypeError(f"{config_file}: {error}") from None

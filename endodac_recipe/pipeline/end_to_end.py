@@ -15,7 +15,7 @@ from typing import Optional
 from accelerate import PartialState
 
 from endodac_recipe.artifacts import export_run, model_of_run, print_sizes
-from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, STARTS_SUMMARIES, TrainConfig, starts_of
 from endodac_recipe.evaluation import TRAINING_FLAGS, NoEvaluationData, evaluation_data, score_model
 from endodac_recipe.run_folder import TrainedRun
 from endodac_recipe.training import train
@@ -42,6 +42,7 @@ def train_evaluate_export(config: TrainConfig, command: Optional[str] = None, qu
         f"trained {result.steps} steps in {result.seconds:.0f} s; phase {result.phase}; photometric loss "
         f"{result.photometric_start:.4f} -> {result.photometric_end:.4f}"
     )
+    print(f"starts: {STARTS_SUMMARIES[starts_of(config)]}")
     if not config.model.weights:
         print(RANDOM_WEIGHTS_NOTE)
     if trained.description.intrinsics_verdict is not None:

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 import dvlora
 from endodac_recipe.atomic_files import remove_stale_temporaries, save_checkpoint, save_safetensors, write_text_atomic
-from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig
+from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, starts_of
 from endodac_recipe.data import TrainBatch, collate_train, resolve_data_path, training_samples
 from endodac_recipe.models import DepthNet, build_base_depth_net, synchronise_batch_norms, warm_start_decoders
 from endodac_recipe.run_folder import (
@@ -428,6 +428,7 @@ class Trainer:
                 if k not in ("system", "trained")
             }
             summary["depth_net_init"] = self.config.model.weights or "random"
+            summary["starts"] = starts_of(self.config)
             if description.intrinsics_verdict is not None:
                 summary["intrinsics_verdict"] = description.intrinsics_verdict.text
             if not self.config.model.weights:
