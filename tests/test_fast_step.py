@@ -262,3 +262,23 @@ def test_turning_the_intrinsics_verdict_off_or_on_resumes(tmp_path) -> None:
     check_resumed_config(older, config.with_options(intrinsics_verdict=False), tmp_path / "checkpoint")
     with pytest.raises(ValueError, match=r"rank: 4 -> 8"):  # and a change that does train is still refused
         check_resumed_config(config.flat(), config.with_options(rank=8), tmp_path / "checkpoint")
+
+
+@pytest.mark.parametrize("lighting", [False, True])
+def test_multiscale_loss_reaches_the_step_and_changes_only_the_coarse_scales(tmp_path, lighting: bool) -> None:
+    """``--multiscale-loss downsampled``: the same networks on the same batch give the same scale-0 loss and another
+    loss at the coarser scales (their photometric error taken on the downsampled frames); a resume refuses it."""
+    config = quickstart_config(output_dir=str(tmp_path), height=64, width=96, batch_size=2, lighting=lighting)
+    system = build_system(config)
+    assert system.multiscale_loss == "upsampled"
+    system.set_stage_modes("main")
+    torch.manual_seed(0)
+    upsampled = system(_batch(), "main").breakdown.per_scale
+    system.multiscale_loss = "downsampled"
+    torch.manual_seed(0)
+    downsampled = system(_batch(), "main").breakdown.per_scale
+    torch.testing.assert_close(downsampled[0], upsampled[0])
+    assert all(not torch.allclose(d, u) for d, u in zip(downsampled[1:], upsampled[1:]))
+    assert build_system(config.with_options(multiscale_loss="downsampled")).multiscale_loss == "downsampled"
+    with pytest.raises(ValueError, match=r"multiscale_loss: 'upsampled' -> 'downsampled'"):
+        check_resumed_config(config.flat(), config.with_options(multiscale_loss="downsampled"), tmp_path / "checkpoint")

@@ -283,3 +283,57 @@ def test_minimum_reprojection_and_auto_masking_against_hand_computed_values() ->
         main_loss_without_lighting(
             ReprojectionTerms((target,), (torch.rand(1, 1, h, w),), ((first,),)), weights, auto_mask=True
         )
+
+
+def _pooled(x: np.ndarray, f: int) -> np.ndarray:
+    """(B, C, H, W) -> (B, C, H / f, W / f) means over f x f blocks, by reshaping."""
+    b, c, h, w = x.shape
+    return x.reshape(b, c, h // f, f, w // f, f).mean(axis=(3, 5))
+
+
+def test_downsampled_multiscale_loss_by_hand() -> None:
+    """``multiscale="downsampled"`` (monodepth v1's multi-scale loss): scale s compares the warped frame and the
+    target averaged over 2^s x 2^s blocks, under the mask averaged alike; L1 only, so every number is by hand."""
+    rng = np.random.default_rng(0)
+    target = rng.random((1, 3, H, W), dtype=np.float32)
+    warped = [[rng.random((1, 3, H, W), dtype=np.float32) for _ in range(2)] for _ in range(2)]  # source x scale
+    terms = ReprojectionTerms(
+        target_pyramid=[torch.from_numpy(target), torch.zeros(1, 3, H // 2, W // 2)],
+        disparities=[torch.ones(1, 1, H, W), torch.ones(1, 1, H // 2, W // 2)],
+        reprojected=[[torch.from_numpy(x) for x in per_scale] for per_scale in warped],
+    )
+    weights = LossWeights(ssim_alpha=0.0, disparity_smoothness=0.0)
+
+    def by_hand(reference: np.ndarray, mask: np.ndarray) -> float:
+        per_scale = []
+        for s in range(2):
+            f = 2**s
+            errors = [
+                (np.abs(_pooled(w_[s], f) - _pooled(reference, f)).mean(1, keepdims=True) * _pooled(mask, f)).sum()
+                / _pooled(mask, f).sum()
+                for w_ in warped
+            ]
+            per_scale.append(np.mean(errors))
+        return float(np.mean(per_scale))
+
+    everywhere = np.ones((1, 1, H, W), dtype=np.float32)
+    out = main_loss_without_lighting(terms, weights, multiscale="downsampled")
+    assert out.reprojection.item() == pytest.approx(by_hand(target, everywhere), rel=1e-5)
+    upsampled = main_loss_without_lighting(terms, weights).reprojection.item()
+    assert upsampled == pytest.approx(np.mean([np.abs(w_[s] - target).mean() for w_ in warped for s in range(2)]))
+    assert upsampled != pytest.approx(out.reprojection.item(), rel=1e-3)
+    # with the lighting modules: the refined target R and the occlusion mask M (its left quarter occluded)
+    refined = rng.random((1, 3, H, W), dtype=np.float32)
+    mask = np.ones((1, 1, H, W), dtype=np.float32)
+    mask[..., : W // 4] = 0.0
+    lighting = LightingTerms(
+        registration=[torch.from_numpy(refined)] * 2,
+        appearance_flow=[torch.zeros(1, 3, H, W)] * 2,
+        refined=[torch.from_numpy(refined)] * 2,
+        flow=[torch.zeros(1, 2, H, W), torch.zeros(1, 2, H // 2, W // 2)],
+        occlusion_mask=torch.from_numpy(mask),
+    )
+    out = main_loss(terms, [lighting, lighting], weights, multiscale="downsampled")
+    assert out.reprojection.item() == pytest.approx(by_hand(refined, mask), rel=1e-5)
+    with pytest.raises(ValueError, match="multiscale"):
+        main_loss_without_lighting(terms, weights, multiscale="v1")

@@ -628,3 +628,31 @@ def test_decoders_start_from_the_weights_files_head_and_a_resume_keeps_them(data
     expected, got = pose(frames[0], frames[1], False), loaded.pose(frames[0], frames[1], False)
     torch.testing.assert_close(got.T, expected.T)
     torch.testing.assert_close(got.K, expected.K)
+
+
+def test_warm_started_runs_of_one_seed_share_their_frozen_base(data: Path, tmp_path: Path) -> None:
+    """Decoders warm-started on other frames (``--decoder-init depth-anything``) live in the adapter's trained
+    copies: the run folders keep the random base as drawn, byte for byte the same, and each run reloads as it
+    trained."""
+    from endodac_recipe.data import SyntheticConfig, ensure_synthetic_dataset
+    from recipe_fixtures import TINY_SYNTHETIC
+
+    other = ensure_synthetic_dataset(tmp_path / "other", SyntheticConfig(**{**TINY_SYNTHETIC, "seed": 5}))
+    results = {}
+    for name, frames in (("a", data), ("b", other)):
+        config = tiny_config(frames, tmp_path / name, max_steps=1, decoder_init="depth-anything")
+        results[name] = train(config, quiet=True)
+    calibrations = [json.loads(RunFiles(tmp_path / n).decoder_calibration.read_text()) for n in "ab"]
+    assert calibrations[0]["medians"] != calibrations[1]["medians"]  # other frames, another warm start
+    bases = [RunFiles(tmp_path / n).base_weights.read_bytes() for n in "ab"]
+    assert bases[0] == bases[1]
+    frames = torch.rand(2, 3, 64, 96, generator=torch.Generator().manual_seed(0))
+    for name in "ab":
+        reloaded, _ = RunFiles(tmp_path / name).load()
+        for net in (reloaded.depth, results[name].system.depth):
+            net.eval()
+        with torch.no_grad():
+            want = results[name].system.depth(frames, mode="multiscale").disparities
+            got = reloaded.depth(frames, mode="multiscale").disparities
+        for w, g in zip(want, got):
+            torch.testing.assert_close(g, w)

@@ -167,6 +167,12 @@ class ModelOptions(_Group):
     auto_mask: bool = _option(
         False, "monodepth2's auto-masking: leave out pixels the unwarped source explains better; needs --lighting off."
     )
+    multiscale_loss: Literal["upsampled", "downsampled"] = _option(
+        "upsampled",
+        "Where each decoder scale's photometric error is taken: upsampled (EndoDAC, monodepth2: the scale's depth "
+        "upsampled to the frame) or downsampled (monodepth v1 / SfMLearner: the warped frame and the target "
+        "area-downsampled by 2^s, a wider basin for the pose on fine texture).",
+    )
     decoder_init: Literal["random", "depth-anything"] = _option(
         "random",
         "Multi-scale decoders: random (EndoDAC) or Depth Anything's own head, its output calibrated into the "

@@ -43,6 +43,7 @@ _MODULES: dict[str, tuple[str, ...]] = {
     "loss_terms": ("LightingTerms", "LossWeights", "MainLossBreakdown", "PositionLossBreakdown", "ReprojectionTerms"),
     "losses": (
         "AppearanceFlowLoss",
+        "MultiscaleLoss",
         "Reprojection",
         "edge_aware_smoothness",
         "main_loss",

@@ -41,6 +41,7 @@ __all__ = [
     "LightingTerms",
     "LossWeights",
     "MainLossBreakdown",
+    "MultiscaleLoss",
     "PositionLossBreakdown",
     "Reprojection",
     "ReprojectionTerms",
@@ -59,6 +60,15 @@ __all__ = [
 #: What the appearance-flow network learns from in :func:`main_loss`: ``"full"``, every term (EndoDAC /
 #: AF-SfMLearner), or ``"registration"``, only the constraint |R - sg(W)| and its smoothness.
 AppearanceFlowLoss = Literal["full", "registration"]
+
+#: Where the photometric error of scale s is taken: ``"upsampled"`` (EndoDAC, monodepth2: the scale's depth upsampled to
+#: the frame, the error at the frame's resolution) or ``"downsampled"`` (monodepth v1 / SfMLearner's multi-scale loss,
+#: monodepth2's ``--v1_multiscale``: the warped frame, the target and the mask area-downsampled by 2^s, so a
+#: displacement of n pixels is n / 2^s pixels at scale s and the pose finds a motion the full resolution's texture
+#: hides; ``benchmarks/README.md``, "The photometric basin"). Here the warp stays at the frame's resolution and its
+#: result is downsampled (the reference's v1 warps the downsampled source): the lighting modules' terms need no
+#: second pyramid, and on the testbed both widen the basin alike.
+MultiscaleLoss = Literal["upsampled", "downsampled"]
 
 _SSIM_C1 = 0.01**2
 _SSIM_C2 = 0.03**2
@@ -239,6 +249,15 @@ def appearance_flow_smoothness(appearance_flow: Tensor, target: Tensor, registra
     return term_x + term_y
 
 
+def _at_scale(x: Tensor, scale: int, multiscale: MultiscaleLoss) -> Tensor:
+    """``x`` (B, C, H, W) where scale ``scale``'s photometric error is taken (:data:`MultiscaleLoss`)."""
+    if multiscale == "upsampled" or scale == 0:
+        return x
+    if multiscale != "downsampled":
+        raise ValueError(f"multiscale must be 'upsampled' or 'downsampled', got {multiscale!r}")
+    return F.avg_pool2d(x, 2**scale)
+
+
 def _mean(values: Sequence[Tensor]) -> Tensor:
     return torch.stack(list(values)).mean()
 
@@ -267,6 +286,7 @@ def main_loss(
     weights: LossWeights = LossWeights(),
     *,
     appearance_flow_loss: AppearanceFlowLoss = "full",
+    multiscale: MultiscaleLoss = "upsampled",
 ) -> MainLossBreakdown:
     """The main loss L of EndoDAC (trains depth, pose, intrinsics and the appearance-flow network).
 
@@ -281,13 +301,16 @@ def main_loss(
     detached in the first term: the appearance-flow network learns through it, i.e. it may move the target
     towards the reconstruction. With ``"registration"`` that term sees sg(R): the appearance flow learns only to
     match the registered source (the constraint and its smoothness), and the photometric term only moves the
-    depth, pose and intrinsics. ``lighting[i]`` belongs to ``reprojection.reprojected[i]``.
+    depth, pose and intrinsics. ``lighting[i]`` belongs to ``reprojection.reprojected[i]``. With
+    ``multiscale="downsampled"`` the first term of scale s compares Î and R downsampled by 2^s under M downsampled
+    alike (:data:`MultiscaleLoss`); the other terms are unchanged.
 
     Args:
         reprojection: target pyramid, disparities and depth/pose reconstructions.
         lighting: one :class:`LightingTerms` per source frame.
         weights: loss weights (EndoDAC defaults).
         appearance_flow_loss: :data:`AppearanceFlowLoss`, what the appearance flow learns from.
+        multiscale: :data:`MultiscaleLoss`, where each scale's photometric error is taken.
 
     Returns:
         :class:`MainLossBreakdown`.
@@ -304,7 +327,10 @@ def main_loss(
             mask = terms.occlusion_mask.detach()
             refined = terms.refined[s]
             target_s = refined.detach() if appearance_flow_loss == "registration" else refined
-            rep_f.append(masked_mean(photometric_error(reprojected[s], target_s, weights.ssim_alpha), mask))
+            error = photometric_error(
+                _at_scale(reprojected[s], s, multiscale), _at_scale(target_s, s, multiscale), weights.ssim_alpha
+            )
+            rep_f.append(masked_mean(error, _at_scale(mask, s, multiscale)))
             constraint = (refined - terms.registration[0].detach()).abs().mean(1, keepdim=True)
             tc_f.append(masked_mean(constraint, mask))
             ts_f.append(
@@ -331,18 +357,26 @@ Reprojection = Literal["mean", "min"]
 
 
 def _reprojection_term(
-    reprojection: ReprojectionTerms, s: int, weights: LossWeights, combine: Reprojection, auto_mask: bool
+    reprojection: ReprojectionTerms,
+    s: int,
+    weights: LossWeights,
+    combine: Reprojection,
+    auto_mask: bool,
+    multiscale: MultiscaleLoss = "upsampled",
 ) -> Tensor:
     """The photometric term of scale ``s`` (see :func:`main_loss_without_lighting`)."""
-    target = reprojection.target_pyramid[0]
-    errors = torch.cat([photometric_error(r[s], target, weights.ssim_alpha) for r in reprojection.reprojected], 1)
+    target = _at_scale(reprojection.target_pyramid[0], s, multiscale)
+    warped = [_at_scale(r[s], s, multiscale) for r in reprojection.reprojected]
+    errors = torch.cat([photometric_error(r, target, weights.ssim_alpha) for r in warped], 1)
     if not auto_mask:
         return errors.min(1).values.mean() if combine == "min" else errors.mean()
     if not reprojection.sources:
         raise ValueError("auto-masking compares with the unwarped sources: give ReprojectionTerms.sources")
     # monodepth2 (trainer.py): the unwarped source's error, plus a little noise to break ties, competes with the
     # warped one; where it is lower (a static camera, a surface moving with it) the pixel is left out.
-    identity = torch.cat([photometric_error(f, target, weights.ssim_alpha) for f in reprojection.sources], 1)
+    identity = torch.cat(
+        [photometric_error(_at_scale(f, s, multiscale), target, weights.ssim_alpha) for f in reprojection.sources], 1
+    )
     identity = identity + 1e-5 * torch.randn_like(identity)
     if combine == "min":
         warped = errors.min(1, keepdim=True).values
@@ -357,6 +391,7 @@ def main_loss_without_lighting(
     *,
     combine: Reprojection = "mean",
     auto_mask: bool = False,
+    multiscale: MultiscaleLoss = "upsampled",
 ) -> MainLossBreakdown:
     """The main loss with the lighting modules off: plain photometric loss plus smoothness.
 
@@ -371,13 +406,15 @@ def main_loss_without_lighting(
         weights: loss weights; only ``ssim_alpha`` and ``disparity_smoothness`` are used.
         combine: :data:`Reprojection`.
         auto_mask: monodepth2's auto-masking.
+        multiscale: :data:`MultiscaleLoss`, where each scale's photometric error is taken (the unwarped sources of
+            the auto-mask downsampled alike).
 
     Returns:
         :class:`MainLossBreakdown` with the transform terms ``None``.
     """
     per_scale, rep, ds = [], [], []
     for s in range(reprojection.num_scales):
-        rep.append(_reprojection_term(reprojection, s, weights, combine, auto_mask))
+        rep.append(_reprojection_term(reprojection, s, weights, combine, auto_mask, multiscale))
         ds.append(weights.disparity_smoothness * _disparity_smoothness(reprojection, s))
         per_scale.append(rep[-1] + ds[-1])
     return MainLossBreakdown(

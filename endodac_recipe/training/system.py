@@ -40,6 +40,7 @@ from endodac_recipe.objective import (
     LightingTerms,
     LossWeights,
     MainLossBreakdown,
+    MultiscaleLoss,
     PositionLossBreakdown,
     Reprojection,
     ReprojectionTerms,
@@ -141,6 +142,7 @@ class EndoDACSystem(nn.Module):
         true_motion: bool = False,
         reprojection: Reprojection = "mean",
         auto_mask: bool = False,
+        multiscale_loss: MultiscaleLoss = "upsampled",
     ) -> None:
         super().__init__()
         if (position is None) != (transform is None):
@@ -163,6 +165,8 @@ class EndoDACSystem(nn.Module):
         #: How the sources' photometric errors combine and whether auto-masking runs (lighting off only;
         #: :func:`~endodac_recipe.objective.losses.main_loss_without_lighting`).
         self.reprojection, self.auto_mask = reprojection, auto_mask
+        #: Where each scale's photometric error is taken (:data:`~endodac_recipe.objective.losses.MultiscaleLoss`).
+        self.multiscale_loss: MultiscaleLoss = multiscale_loss
         self.min_depth = min_depth
         self.max_depth = max_depth
         self.channels_last = channels_last
@@ -234,11 +238,21 @@ class EndoDACSystem(nn.Module):
         refined_change = None
         if self.lighting:
             lighting = self._lighting_terms(batch, "main")
-            breakdown = main_loss(reprojection, lighting, self.weights, appearance_flow_loss=self.appearance_flow_loss)
+            breakdown = main_loss(
+                reprojection,
+                lighting,
+                self.weights,
+                appearance_flow_loss=self.appearance_flow_loss,
+                multiscale=self.multiscale_loss,
+            )
             refined_change = _refined_change(lighting, target, [batch.frame(f) for f in self._sources(batch)])
         else:
             breakdown = main_loss_without_lighting(
-                reprojection, self.weights, combine=self.reprojection, auto_mask=self.auto_mask
+                reprojection,
+                self.weights,
+                combine=self.reprojection,
+                auto_mask=self.auto_mask,
+                multiscale=self.multiscale_loss,
             )
         return StageOutput(
             loss=breakdown.total,
@@ -386,4 +400,5 @@ def build_system(
         true_motion=config.model.motion == "ground-truth",
         reprojection=config.model.reprojection,
         auto_mask=config.model.auto_mask,
+        multiscale_loss=config.model.multiscale_loss,
     )

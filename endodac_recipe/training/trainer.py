@@ -121,7 +121,13 @@ def prepare_run(
     # On resume the frozen base is read back, not rebuilt from the seed (another torch could draw differently).
     options, seed = config.model, config.optimisation.seed
     base = folder.load_base_depth_net(options, seed) if config.run.resume else build_base_depth_net(options, seed)
-    calibration = None
+    calibration, drawn = None, None
+    if not config.model.weights and not config.run.resume:
+        # The random base as drawn, before the warm start below: the run folder keeps this one, so runs of one seed
+        # share one frozen DepthNet whatever frames calibrated their decoders (an export folder of several
+        # endoscopes, docs/guides/several-endoscopes.md), as runs from one weights file do. The warm-started
+        # decoders are the adapter's trained copies (PEFT's modules_to_save), saved with the checkpoint.
+        drawn = {k: v.detach().clone() for k, v in base.state_dict().items()}
     if config.model.decoder_init == "depth-anything" and not config.run.resume:
         if dataset is None:
             raise ValueError("--decoder-init depth-anything needs the training frames to calibrate the decoders.")
@@ -134,7 +140,7 @@ def prepare_run(
         config.save_yaml(folder.config)
         if not config.model.weights and not folder.base_weights.exists():
             # A random base cannot be rebuilt from a file name: keep it, so export / evaluate find it.
-            save_safetensors(folder.base_weights, base.state_dict(), metadata={"format": "endodac-depthnet"})
+            save_safetensors(folder.base_weights, drawn or base.state_dict(), metadata={"format": "endodac-depthnet"})
         if calibration is not None:
             write_text_atomic(folder.decoder_calibration, json.dumps(calibration.to_dict(), indent=2) + "\n")
     return base, state
