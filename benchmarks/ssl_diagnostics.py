@@ -89,9 +89,10 @@ def _min_reprojection(
     after_warp: bool = False,
 ) -> torch.Tensor:
     """Per-pixel minimum over the two sources of the photometric error (paper eq. 5), averaged over the pixels;
-    (B,) per triplet. With ``scales`` > 1 the mean of that over the image scales (:func:`_downsampled`), or with
-    ``after_warp`` over the full-resolution warp and target area-downsampled by 2^s (the training step's
-    ``--multiscale-loss downsampled``).
+    (B,) per triplet. With ``scales`` > 1 the mean of that over the image scales (:func:`_downsampled`: the images
+    downsampled before the warp, as the training step's ``--multiscale-loss downsampled``), or with ``after_warp``
+    over the full-resolution warp and target area-downsampled by 2^s (the alternative measured beside it; its pose
+    learned more slowly, benchmarks/README.md).
 
     ``K``: one (B, 4, 4) intrinsics for both sources, or one per source (what the Pose-Intrinsics net predicts
     for each pair).

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -285,55 +286,47 @@ def test_minimum_reprojection_and_auto_masking_against_hand_computed_values() ->
         )
 
 
-def _pooled(x: np.ndarray, f: int) -> np.ndarray:
-    """(B, C, H, W) -> (B, C, H / f, W / f) means over f x f blocks, by reshaping."""
-    b, c, h, w = x.shape
-    return x.reshape(b, c, h // f, f, w // f, f).mean(axis=(3, 5))
-
-
-def test_downsampled_multiscale_loss_by_hand() -> None:
-    """``multiscale="downsampled"`` (monodepth v1's multi-scale loss): scale s compares the warped frame and the
-    target averaged over 2^s x 2^s blocks, under the mask averaged alike; L1 only, so every number is by hand."""
+def test_reconstructions_at_their_scale_are_compared_there_by_hand() -> None:
+    """``--multiscale-loss downsampled`` (monodepth v1): the training step hands over Î_f^s at the scale's resolution
+    and the loss compares it there: with the target's pyramid level (no lighting), with the refined target and the
+    mask resized to it (lighting); L1 only, so every number is by hand."""
     rng = np.random.default_rng(0)
-    target = rng.random((1, 3, H, W), dtype=np.float32)
-    warped = [[rng.random((1, 3, H, W), dtype=np.float32) for _ in range(2)] for _ in range(2)]  # source x scale
+    pyramid = [rng.random((1, 3, H >> s, W >> s), dtype=np.float32) for s in range(2)]
+    warped = [[rng.random((1, 3, H >> s, W >> s), dtype=np.float32) for s in range(2)] for _ in range(2)]
     terms = ReprojectionTerms(
-        target_pyramid=[torch.from_numpy(target), torch.zeros(1, 3, H // 2, W // 2)],
-        disparities=[torch.ones(1, 1, H, W), torch.ones(1, 1, H // 2, W // 2)],
+        target_pyramid=[torch.from_numpy(x) for x in pyramid],
+        disparities=[torch.ones(1, 1, H >> s, W >> s) for s in range(2)],
         reprojected=[[torch.from_numpy(x) for x in per_scale] for per_scale in warped],
     )
     weights = LossWeights(ssim_alpha=0.0, disparity_smoothness=0.0)
-
-    def by_hand(reference: np.ndarray, mask: np.ndarray) -> float:
-        per_scale = []
-        for s in range(2):
-            f = 2**s
-            errors = [
-                (np.abs(_pooled(w_[s], f) - _pooled(reference, f)).mean(1, keepdims=True) * _pooled(mask, f)).sum()
-                / _pooled(mask, f).sum()
-                for w_ in warped
-            ]
-            per_scale.append(np.mean(errors))
-        return float(np.mean(per_scale))
-
-    everywhere = np.ones((1, 1, H, W), dtype=np.float32)
-    out = main_loss_without_lighting(terms, weights, multiscale="downsampled")
-    assert out.reprojection.item() == pytest.approx(by_hand(target, everywhere), rel=1e-5)
-    upsampled = main_loss_without_lighting(terms, weights).reprojection.item()
-    assert upsampled == pytest.approx(np.mean([np.abs(w_[s] - target).mean() for w_ in warped for s in range(2)]))
-    assert upsampled != pytest.approx(out.reprojection.item(), rel=1e-3)
-    # with the lighting modules: the refined target R and the occlusion mask M (its left quarter occluded)
-    refined = rng.random((1, 3, H, W), dtype=np.float32)
-    mask = np.ones((1, 1, H, W), dtype=np.float32)
-    mask[..., : W // 4] = 0.0
+    out = main_loss_without_lighting(terms, weights)
+    by_hand = np.mean([np.mean([np.abs(w_[s] - pyramid[s]).mean() for w_ in warped]) for s in range(2)])
+    assert out.reprojection.item() == pytest.approx(by_hand, rel=1e-5)
+    # with the lighting modules: a uniform refined target c, the mask resized to each scale
+    c = 0.4
     lighting = LightingTerms(
-        registration=[torch.from_numpy(refined)] * 2,
+        registration=[torch.full((1, 3, H, W), c)] * 2,
         appearance_flow=[torch.zeros(1, 3, H, W)] * 2,
-        refined=[torch.from_numpy(refined)] * 2,
+        refined=[torch.full((1, 3, H, W), c)] * 2,
         flow=[torch.zeros(1, 2, H, W), torch.zeros(1, 2, H // 2, W // 2)],
-        occlusion_mask=torch.from_numpy(mask),
+        occlusion_mask=torch.ones(1, 1, H, W),
     )
-    out = main_loss(terms, [lighting, lighting], weights, multiscale="downsampled")
-    assert out.reprojection.item() == pytest.approx(by_hand(refined, mask), rel=1e-5)
-    with pytest.raises(ValueError, match="multiscale"):
-        main_loss_without_lighting(terms, weights, multiscale="v1")
+    out = main_loss(terms, [lighting, lighting], weights)
+    by_hand = np.mean([np.mean([np.abs(w_[s] - c).mean() for w_ in warped]) for s in range(2)])
+    assert out.reprojection.item() == pytest.approx(by_hand, rel=1e-5)
+    # an occluded left half (columns 0-5 of 12): at scale 1 the mask is the antialiased bilinear filter's, a triangle
+    # over 4 columns, weights 1/8, 3/8, 3/8, 1/8: columns 0-5 of 6 get 0, 0, 1/8, 7/8, 1, 1
+    mask = torch.ones(1, 1, H, W)
+    mask[..., : W // 2] = 0.0
+    occluded = dataclasses.replace(lighting, occlusion_mask=mask)
+    scale1 = main_loss(terms, [occluded, occluded], weights).per_scale[1].item()
+    weight = np.array([0, 0, 1 / 8, 7 / 8, 1, 1])
+    errors = [np.abs(w_[1][0] - c).mean(0) for w_ in warped]  # (H/2, W/2) per source
+    by_hand = np.mean([(e * weight).sum() / (weight.sum() * e.shape[0]) for e in errors])
+    assert scale1 == pytest.approx(by_hand, rel=1e-5)
+    with pytest.raises(ValueError, match="at the frame's resolution"):
+        ReprojectionTerms(
+            target_pyramid=terms.target_pyramid,
+            disparities=terms.disparities,
+            reprojected=[[torch.zeros(1, 3, H, W), torch.zeros(1, 3, H // 2, W // 2)], [torch.zeros(1, 3, H, W)] * 2],
+        )

@@ -170,8 +170,8 @@ class ModelOptions(_Group):
     multiscale_loss: Literal["upsampled", "downsampled"] = _option(
         "upsampled",
         "Where each decoder scale's photometric error is taken: upsampled (EndoDAC, monodepth2: the scale's depth "
-        "upsampled to the frame) or downsampled (monodepth v1 / SfMLearner: the warped frame and the target "
-        "area-downsampled by 2^s, a wider basin for the pose on fine texture).",
+        "upsampled to the frame) or downsampled (monodepth v1 / SfMLearner: the source downsampled to the scale and "
+        "warped with its depth there; a wider basin for the pose on fine texture, benchmarks/README.md).",
     )
     decoder_init: Literal["random", "depth-anything"] = _option(
         "random",

@@ -96,7 +96,9 @@ class ReprojectionTerms:
         target_pyramid: color(0, s), the un-augmented target at each scale, (B, 3, H/2^s, W/2^s).
         disparities: d_s, the sigmoid disparity at its native scale-s resolution, (B, 1, H/2^s, W/2^s).
         reprojected: one entry per source frame f, each one image per scale: Î_f^s, source f
-            warped with the depth from d_s upsampled to full resolution, (B, 3, H, W).
+            warped with the depth from d_s upsampled to full resolution, (B, 3, H, W), or (``--multiscale-loss
+            downsampled``) source f downsampled to the scale and warped with d_s at its own resolution,
+            (B, 3, H/2^s, W/2^s); every source at one scale alike.
         sources: the source frames unwarped, one (B, 3, H, W) per source frame (monodepth2's auto-masking compares
             with them); empty when not needed.
     """
@@ -125,7 +127,13 @@ class ReprojectionTerms:
             if len(per_scale) != scales:
                 raise ValueError(f"reprojected[{i}] has {len(per_scale)} scales but target_pyramid has {scales}")
             for s, image in enumerate(per_scale):
-                check_shape(image, f"reprojected[{i}][{s}]", (b, 3, h, w))
+                _, _, h_i, w_i = check_shape(image, f"reprojected[{i}][{s}]", (b, 3, "h", "w"))
+                allowed = {(h, w), tuple(self.target_pyramid[s].shape[-2:])}
+                if (h_i, w_i) not in allowed or (h_i, w_i) != tuple(self.reprojected[0][s].shape[-2:]):
+                    raise ValueError(
+                        f"reprojected[{i}][{s}] is {h_i}x{w_i}: a reconstruction is at the frame's resolution "
+                        f"{h}x{w} or at its scale's {tuple(self.target_pyramid[s].shape[-2:])}, every source alike"
+                    )
         object.__setattr__(self, "sources", tuple(self.sources))
         if self.sources and len(self.sources) != len(self.reprojected):
             raise ValueError(f"{len(self.sources)} sources for {len(self.reprojected)} reprojected source frames")

@@ -14,7 +14,9 @@ Composite losses (ShuweiShao/AF-SfMLearner / BeileiCui/EndoDAC ``trainer_end_to_
 
 Images are RGB in [0, 1]; SSIM and the photometric error run in float32 even under autocast
 (C1 = 1e-4 is below bfloat16's resolution near 1). A scale s of a pyramid has resolution (H / 2^s, W / 2^s); scale 0 is
-the training resolution.
+the training resolution. Each scale's photometric error is taken at the resolution of its reconstruction Î_f^s
+(:data:`MultiscaleLoss`): the frame's (EndoDAC, monodepth2) or the scale's (monodepth v1); the target, the refined
+target and the masks it is compared under are resized to it.
 """
 
 from __future__ import annotations
@@ -61,13 +63,13 @@ __all__ = [
 #: AF-SfMLearner), or ``"registration"``, only the constraint |R - sg(W)| and its smoothness.
 AppearanceFlowLoss = Literal["full", "registration"]
 
-#: Where the photometric error of scale s is taken: ``"upsampled"`` (EndoDAC, monodepth2: the scale's depth upsampled to
-#: the frame, the error at the frame's resolution) or ``"downsampled"`` (monodepth v1 / SfMLearner's multi-scale loss,
-#: monodepth2's ``--v1_multiscale``: the warped frame, the target and the mask area-downsampled by 2^s, so a
-#: displacement of n pixels is n / 2^s pixels at scale s and the pose finds a motion the full resolution's texture
-#: hides; ``benchmarks/README.md``, "The photometric basin"). Here the warp stays at the frame's resolution and its
-#: result is downsampled (the reference's v1 warps the downsampled source): the lighting modules' terms need no
-#: second pyramid, and on the testbed both widen the basin alike.
+#: Where the photometric error of scale s is taken, which the training step chooses when it warps
+#: (``--multiscale-loss``): ``"upsampled"`` (EndoDAC, monodepth2: the scale's depth upsampled to the frame, the
+#: source warped at the frame's resolution) or ``"downsampled"`` (monodepth v1 / SfMLearner's multi-scale loss,
+#: monodepth2's ``--v1_multiscale``: the source downsampled to the scale and warped with the scale's own depth and K
+#: scaled alike, so a displacement of n pixels is n / 2^s pixels at scale s and the pose can find a motion the frame's
+#: fine texture hides; ``benchmarks/README.md``, "The photometric basin"). The losses follow the reconstructions'
+#: size.
 MultiscaleLoss = Literal["upsampled", "downsampled"]
 
 _SSIM_C1 = 0.01**2
@@ -249,13 +251,21 @@ def appearance_flow_smoothness(appearance_flow: Tensor, target: Tensor, registra
     return term_x + term_y
 
 
-def _at_scale(x: Tensor, scale: int, multiscale: MultiscaleLoss) -> Tensor:
-    """``x`` (B, C, H, W) where scale ``scale``'s photometric error is taken (:data:`MultiscaleLoss`)."""
-    if multiscale == "upsampled" or scale == 0:
+def _resized(x: Tensor, like: Tensor) -> Tensor:
+    """``x`` (B, C, H, W) at ``like``'s resolution: itself when it has it, else resized with the antialiased bilinear
+    filter the image pyramid is built with (``training.system.image_pyramid``)."""
+    size = like.shape[-2:]
+    if x.shape[-2:] == size:
         return x
-    if multiscale != "downsampled":
-        raise ValueError(f"multiscale must be 'upsampled' or 'downsampled', got {multiscale!r}")
-    return F.avg_pool2d(x, 2**scale)
+    return F.interpolate(x, size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
+
+
+def _target_at(pyramid: Sequence[Tensor], like: Tensor) -> Tensor:
+    """The pyramid's level at ``like``'s resolution (scale 0 for a reconstruction at the frame's), else resized."""
+    for level in pyramid:
+        if level.shape[-2:] == like.shape[-2:]:
+            return level
+    return _resized(pyramid[0], like)
 
 
 def _mean(values: Sequence[Tensor]) -> Tensor:
@@ -286,7 +296,6 @@ def main_loss(
     weights: LossWeights = LossWeights(),
     *,
     appearance_flow_loss: AppearanceFlowLoss = "full",
-    multiscale: MultiscaleLoss = "upsampled",
 ) -> MainLossBreakdown:
     """The main loss L of EndoDAC (trains depth, pose, intrinsics and the appearance-flow network).
 
@@ -301,16 +310,15 @@ def main_loss(
     detached in the first term: the appearance-flow network learns through it, i.e. it may move the target
     towards the reconstruction. With ``"registration"`` that term sees sg(R): the appearance flow learns only to
     match the registered source (the constraint and its smoothness), and the photometric term only moves the
-    depth, pose and intrinsics. ``lighting[i]`` belongs to ``reprojection.reprojected[i]``. With
-    ``multiscale="downsampled"`` the first term of scale s compares Î and R downsampled by 2^s under M downsampled
-    alike (:data:`MultiscaleLoss`); the other terms are unchanged.
+    depth, pose and intrinsics. ``lighting[i]`` belongs to ``reprojection.reprojected[i]``. A reconstruction Î_f^s at
+    the scale's resolution (``--multiscale-loss downsampled``) is compared with R_f^s under M_f resized to it
+    (:data:`MultiscaleLoss`); the other terms stay at the frame's resolution.
 
     Args:
         reprojection: target pyramid, disparities and depth/pose reconstructions.
         lighting: one :class:`LightingTerms` per source frame.
         weights: loss weights (EndoDAC defaults).
         appearance_flow_loss: :data:`AppearanceFlowLoss`, what the appearance flow learns from.
-        multiscale: :data:`MultiscaleLoss`, where each scale's photometric error is taken.
 
     Returns:
         :class:`MainLossBreakdown`.
@@ -327,10 +335,8 @@ def main_loss(
             mask = terms.occlusion_mask.detach()
             refined = terms.refined[s]
             target_s = refined.detach() if appearance_flow_loss == "registration" else refined
-            error = photometric_error(
-                _at_scale(reprojected[s], s, multiscale), _at_scale(target_s, s, multiscale), weights.ssim_alpha
-            )
-            rep_f.append(masked_mean(error, _at_scale(mask, s, multiscale)))
+            error = photometric_error(reprojected[s], _resized(target_s, reprojected[s]), weights.ssim_alpha)
+            rep_f.append(masked_mean(error, _resized(mask, reprojected[s])))
             constraint = (refined - terms.registration[0].detach()).abs().mean(1, keepdim=True)
             tc_f.append(masked_mean(constraint, mask))
             ts_f.append(
@@ -357,16 +363,12 @@ Reprojection = Literal["mean", "min"]
 
 
 def _reprojection_term(
-    reprojection: ReprojectionTerms,
-    s: int,
-    weights: LossWeights,
-    combine: Reprojection,
-    auto_mask: bool,
-    multiscale: MultiscaleLoss = "upsampled",
+    reprojection: ReprojectionTerms, s: int, weights: LossWeights, combine: Reprojection, auto_mask: bool
 ) -> Tensor:
-    """The photometric term of scale ``s`` (see :func:`main_loss_without_lighting`)."""
-    target = _at_scale(reprojection.target_pyramid[0], s, multiscale)
-    warped = [_at_scale(r[s], s, multiscale) for r in reprojection.reprojected]
+    """The photometric term of scale ``s`` (see :func:`main_loss_without_lighting`), at the resolution of the scale's
+    reconstructions (:data:`MultiscaleLoss`)."""
+    warped = [r[s] for r in reprojection.reprojected]
+    target = _target_at(reprojection.target_pyramid, warped[0])
     errors = torch.cat([photometric_error(r, target, weights.ssim_alpha) for r in warped], 1)
     if not auto_mask:
         return errors.min(1).values.mean() if combine == "min" else errors.mean()
@@ -375,7 +377,7 @@ def _reprojection_term(
     # monodepth2 (trainer.py): the unwarped source's error, plus a little noise to break ties, competes with the
     # warped one; where it is lower (a static camera, a surface moving with it) the pixel is left out.
     identity = torch.cat(
-        [photometric_error(_at_scale(f, s, multiscale), target, weights.ssim_alpha) for f in reprojection.sources], 1
+        [photometric_error(_resized(f, target), target, weights.ssim_alpha) for f in reprojection.sources], 1
     )
     identity = identity + 1e-5 * torch.randn_like(identity)
     if combine == "min":
@@ -391,7 +393,6 @@ def main_loss_without_lighting(
     *,
     combine: Reprojection = "mean",
     auto_mask: bool = False,
-    multiscale: MultiscaleLoss = "upsampled",
 ) -> MainLossBreakdown:
     """The main loss with the lighting modules off: plain photometric loss plus smoothness.
 
@@ -406,15 +407,13 @@ def main_loss_without_lighting(
         weights: loss weights; only ``ssim_alpha`` and ``disparity_smoothness`` are used.
         combine: :data:`Reprojection`.
         auto_mask: monodepth2's auto-masking.
-        multiscale: :data:`MultiscaleLoss`, where each scale's photometric error is taken (the unwarped sources of
-            the auto-mask downsampled alike).
 
     Returns:
         :class:`MainLossBreakdown` with the transform terms ``None``.
     """
     per_scale, rep, ds = [], [], []
     for s in range(reprojection.num_scales):
-        rep.append(_reprojection_term(reprojection, s, weights, combine, auto_mask, multiscale))
+        rep.append(_reprojection_term(reprojection, s, weights, combine, auto_mask))
         ds.append(weights.disparity_smoothness * _disparity_smoothness(reprojection, s))
         per_scale.append(rep[-1] + ds[-1])
     return MainLossBreakdown(

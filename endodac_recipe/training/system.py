@@ -227,7 +227,9 @@ class EndoDACSystem(nn.Module):
         target, target_aug = batch.frame(0), batch.frame(0, augmented=True)
         h, w = target.shape[-2:]
         disparities = self.depth(target_aug, mode="multiscale").disparities
-        depths = [disp_to_depth(upsample_to(d, h, w), self.min_depth, self.max_depth)[1] for d in disparities]
+        # each scale's depth at the frame's resolution (EndoDAC, monodepth2) or at its own (monodepth v1)
+        sized = (lambda d: d) if self.multiscale_loss == "downsampled" else (lambda d: upsample_to(d, h, w))  # noqa: E731
+        depths = [disp_to_depth(sized(d), self.min_depth, self.max_depth)[1] for d in disparities]
         warped, used_K, T = self._reproject_batched(batch, target_aug, depths)
         reprojection = ReprojectionTerms(
             target_pyramid=image_pyramid(target),
@@ -238,21 +240,11 @@ class EndoDACSystem(nn.Module):
         refined_change = None
         if self.lighting:
             lighting = self._lighting_terms(batch, "main")
-            breakdown = main_loss(
-                reprojection,
-                lighting,
-                self.weights,
-                appearance_flow_loss=self.appearance_flow_loss,
-                multiscale=self.multiscale_loss,
-            )
+            breakdown = main_loss(reprojection, lighting, self.weights, appearance_flow_loss=self.appearance_flow_loss)
             refined_change = _refined_change(lighting, target, [batch.frame(f) for f in self._sources(batch)])
         else:
             breakdown = main_loss_without_lighting(
-                reprojection,
-                self.weights,
-                combine=self.reprojection,
-                auto_mask=self.auto_mask,
-                multiscale=self.multiscale_loss,
+                reprojection, self.weights, combine=self.reprojection, auto_mask=self.auto_mask
             )
         return StageOutput(
             loss=breakdown.total,
@@ -282,7 +274,7 @@ class EndoDACSystem(nn.Module):
         if self.true_motion:
             T = _true_transforms(batch, depths[0])
             K, inv_K = batch.K[:, 0].repeat(n, 1, 1), batch.inv_K[:, 0].repeat(n, 1, 1)
-            per_scale = [warp_image(source, depth.repeat(n, 1, 1, 1), K, inv_K, T).image for depth in depths]
+            per_scale = self._warps(source, depths, K, inv_K, T, n)
             return [tuple(image[i * b : (i + 1) * b] for image in per_scale) for i in range(n)], K[(n - 1) * b :], T
         src_aug = torch.cat([batch.frame(f, augmented=True) for f in sources])
         tgt_aug = torch.cat([target_aug] * n)
@@ -297,9 +289,26 @@ class EndoDACSystem(nn.Module):
             K, inv_K = out.K, out.inv_K
         else:
             K, inv_K = batch.K[:, 0].repeat(n, 1, 1), batch.inv_K[:, 0].repeat(n, 1, 1)
-        per_scale = [warp_image(source, depth.repeat(n, 1, 1, 1), K, inv_K, out.T).image for depth in depths]
+        per_scale = self._warps(source, depths, K, inv_K, out.T, n)
         warped = [tuple(image[i * b : (i + 1) * b] for image in per_scale) for i in range(n)]
         return warped, K[(n - 1) * b :], out.T
+
+    def _warps(self, source: Tensor, depths: list[Tensor], K: Tensor, inv_K: Tensor, T: Tensor, n: int) -> list[Tensor]:
+        """The stacked sources (n B, 3, H, W) warped with each scale's depth (B, 1, ., .): at the frame's resolution,
+        or (``--multiscale-loss downsampled``) each source downsampled to the scale (the image pyramid's filter) and
+        warped with K's first two rows divided by 2^s (monodepth2's scaled K)."""
+        if self.multiscale_loss == "upsampled":
+            return [warp_image(source, depth.repeat(n, 1, 1, 1), K, inv_K, T).image for depth in depths]
+        warped = []
+        for s, (image, depth) in enumerate(zip(image_pyramid(source, len(depths)), depths)):
+            if s == 0:
+                K_s, inv_K_s = K, inv_K
+            else:
+                K_s = K.clone()
+                K_s[:, :2] /= 2**s
+                inv_K_s = torch.linalg.inv(K_s)
+            warped.append(warp_image(image, depth.repeat(n, 1, 1, 1), K_s, inv_K_s, T).image)
+        return warped
 
 
 def _true_transforms(batch: TrainBatch, depth: Tensor) -> Tensor:
