@@ -64,13 +64,20 @@ def test_no_argument_is_the_quickstart_and_other_data_the_adapted_preset() -> No
         128,
         60,
     )
-    # the measured starts, the decoders at 1/100 of the quickstart's lr 2e-4
+    # the measured starts; a random DepthNet (no --weights) has no trained head to warm the decoders from
+    random_decoders = {**MEASURED_STARTS, "decoder_init": "random", "decoder_lr": 0.0}
+    assert _starts(config) == random_decoders and starts_of(config) == "adapted"
+    config, _ = _resolve("--weights", "depth_anything_vits14.pth")  # with weights: warm, at 1/100 of lr 2e-4
     assert _starts(config) == {**MEASURED_STARTS, "decoder_lr": pytest.approx(2e-6)} and starts_of(config) == "adapted"
     for data in (kind for kind in TRAIN_KINDS if kind != "synthetic"):
-        config, preset = _resolve("--data", data, "--data-path", "x")
-        paper_sizes = TrainConfig.from_dict({"data": data, "data_path": "x", **MEASURED_STARTS, "decoder_lr": 1e-6})
+        config, preset = _resolve("--data", data, "--data-path", "x", "--weights", "w.pth")
+        paper_sizes = TrainConfig.from_dict(
+            {"data": data, "data_path": "x", "weights": "w.pth", **MEASURED_STARTS, "decoder_lr": 1e-6}
+        )
         assert preset == "adapted" and _options(config) == _options(paper_sizes), data
         assert starts_of(config) == "adapted"
+        config, _ = _resolve("--data", data, "--data-path", "x")
+        assert _starts(config) == random_decoders and starts_of(config) == "adapted"
     assert (
         config.model.backbone,
         config.data.height,
@@ -88,17 +95,21 @@ def test_preset_paper_is_the_paper_exactly() -> None:
 
 
 def test_the_decoders_rate_follows_lr_unless_given(tmp_path: Path) -> None:
-    config, _ = _resolve("--data", "folder", "--data-path", "x", "--lr", "3e-4")
+    weights = ("--weights", "w.pth")
+    config, _ = _resolve("--data", "folder", "--data-path", "x", "--lr", "3e-4", *weights)
     assert config.optimisation.decoder_lr == pytest.approx(3e-4 * DECODER_LR_SHARE) == pytest.approx(3e-6)
-    config, _ = _resolve("--lr", "3e-4", "--decoder-lr", "5e-5")
+    config, _ = _resolve("--lr", "3e-4", "--decoder-lr", "5e-5", *weights)
     assert config.optimisation.decoder_lr == 5e-5
     yaml = tmp_path / "run.yaml"
-    yaml.write_text("lr: 4.0e-4\n")
+    yaml.write_text("lr: 4.0e-4\nweights: w.pth\n")
     assert _resolve("--config", str(yaml))[0].optimisation.decoder_lr == pytest.approx(4e-6)
-    yaml.write_text("decoder_lr: 0.0\n")  # one learning rate, as the paper: the rest of the measured starts
+    yaml.write_text("decoder_lr: 0.0\nweights: w.pth\n")  # one learning rate, as the paper: the rest measured
     config, _ = _resolve("--config", str(yaml))
     assert config.optimisation.decoder_lr == 0.0 and starts_of(config) == "mixed"
     assert starts_of(quickstart_config(pose_scale=1e-3)) == "mixed"
+    # what a run gives itself stays: warm decoders on a random DepthNet when asked for
+    config = quickstart_config(decoder_init="depth-anything")
+    assert config.model.decoder_init == "depth-anything" and starts_of(config) == "mixed"
 
 
 def test_an_explicit_preset_and_what_overrides_it(tmp_path: Path) -> None:

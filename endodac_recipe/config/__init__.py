@@ -174,9 +174,11 @@ ADAPTED_PRESETS = ("quickstart", "adapted")
 #: What each preset is, in the line ``train`` prints.
 PRESET_SUMMARIES: dict[str, str] = {
     "quickstart": "built-in synthetic endoscopy, ViT-S DepthNet at 96×128, 60 steps (about 3 minutes on a 2-core CPU), "
-    "the measured starts (warm decoders at lr / 100, temporal pose pairs, pose x 0.01, appearance flow from zero)",
+    "the measured starts (temporal pose pairs, pose x 0.01, appearance flow from zero; with --weights the decoders "
+    "warm-started at lr / 100)",
     "adapted": "the paper's sizes (ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps) with the "
-    "measured starts (warm decoders at lr / 100, temporal pose pairs, pose x 0.01, appearance flow from zero)",
+    "measured starts (temporal pose pairs, pose x 0.01, appearance flow from zero; with --weights the decoders "
+    "warm-started at lr / 100)",
     "paper": "the paper's settings exactly: ViT-B at 256×320, batch 8, 20 epochs, lr 1e-4, DV-LoRA warm-up 5000 steps, "
     "random decoders, [source, target] pose pairs, pose x 0.001, appearance flow from random heads",
 }
@@ -184,8 +186,8 @@ PRESET_SUMMARIES: dict[str, str] = {
 
 #: What each value of :func:`starts_of` means, in the summary ``train`` prints.
 STARTS_SUMMARIES: dict[str, str] = {
-    "adapted": "adapted (the measured starts: warm decoders at their own rate, temporal pose pairs, pose x 0.01, "
-    "appearance flow from zero; docs/fidelity.md)",
+    "adapted": "adapted (the measured starts: temporal pose pairs, pose x 0.01, appearance flow from zero, the "
+    "decoders warm at their own rate from a trained head or random from a random DepthNet; docs/fidelity.md)",
     "paper": "the paper's (random decoders, one learning rate, [source, target] pose pairs, pose x 0.001, "
     "appearance flow from random heads)",
     "mixed": "mixed (some of the measured starts, some of the paper's: see config.yaml)",
@@ -193,32 +195,50 @@ STARTS_SUMMARIES: dict[str, str] = {
 
 
 def starts_of(config: "TrainConfig") -> str:
-    """Which starts a run's options are: ``"adapted"`` (:data:`ADAPTED_STARTS`, the decoders at their own rate),
-    ``"paper"`` (the paper's, one learning rate), else ``"mixed"`` (some of each; the training summary says it)."""
+    """Which starts a run's options are: ``"adapted"`` (:data:`ADAPTED_STARTS` as :func:`preset_options` sets them:
+    with weights the decoders warm at their own rate, without them random at ``lr``), ``"paper"`` (the paper's, one
+    learning rate), else ``"mixed"`` (some of each; the training summary says it)."""
     flat = config.flat()
     paper = {name: option_field(name).default for name in (*ADAPTED_STARTS, "decoder_lr")}
-    if all(flat[name] == value for name, value in ADAPTED_STARTS.items()) and flat["decoder_lr"] > 0:
+    decoders = ("depth-anything", True) if flat["weights"] else ("random", False)
+    if (
+        all(flat[name] == value for name, value in ADAPTED_STARTS.items() if name != "decoder_init")
+        and (
+            flat["decoder_init"],
+            flat["decoder_lr"] > 0,
+        )
+        == decoders
+    ):
         return "adapted"
     if all(flat[name] == value for name, value in paper.items()):
         return "paper"
     return "mixed"
 
 
-def with_decoder_lr(values: dict[str, Any], preset: str) -> dict[str, Any]:
-    """``values`` (flat options) with ``decoder_lr`` at :data:`DECODER_LR_SHARE` of ``lr`` where ``preset`` starts
-    from :data:`ADAPTED_STARTS` and ``values`` give no ``decoder_lr``."""
-    if preset not in ADAPTED_PRESETS or "decoder_lr" in values:
+def preset_options(preset: str, given: dict[str, Any]) -> dict[str, Any]:
+    """The options ``preset`` sets for a run whose own options (YAML, flags) are ``given``, flat.
+
+    In the presets with :data:`ADAPTED_STARTS` the decoders' start depends on the DepthNet: with ``--weights`` (a
+    trained head to copy) they are warm-started and train at :data:`DECODER_LR_SHARE` of ``lr``; a random DepthNet
+    (no weights, as the quickstart) has no head worth copying, so its decoders start random at ``lr``, as the paper's
+    (the quickstart measured both: ``benchmarks/README.md``, "The default job"). What ``given`` sets is not changed.
+    """
+    values = dict(PRESETS[preset])
+    if preset not in ADAPTED_PRESETS:
         return values
-    lr = values.get("lr", option_field("lr").default)
-    if not isinstance(lr, (int, float)) or isinstance(lr, bool):
-        return values  # a wrong type: TrainConfig.from_dict names it
-    return {**values, "decoder_lr": float(f"{float(lr) * DECODER_LR_SHARE:.6g}")}
+    if not given.get("weights", values.get("weights")):
+        values["decoder_init"] = "random"
+        return values
+    lr = given.get("lr", values.get("lr", option_field("lr").default))
+    if isinstance(lr, (int, float)) and not isinstance(lr, bool):  # a wrong type: TrainConfig.from_dict names it
+        values["decoder_lr"] = float(f"{float(lr) * DECODER_LR_SHARE:.6g}")
+    return values
 
 
 def quickstart_config(**overrides: Any) -> TrainConfig:
     """The built-in default job (``--preset quickstart``): synthetic endoscopy, ViT-S, 96×128, 60 steps, the
-    measured starts (:data:`ADAPTED_STARTS`, the decoders at :data:`DECODER_LR_SHARE` of ``lr``)."""
-    return TrainConfig.from_dict(with_decoder_lr({**PRESETS["quickstart"], **overrides}, "quickstart"))
+    measured starts (:data:`ADAPTED_STARTS`; :func:`preset_options`: random decoders without ``weights``)."""
+    return TrainConfig.from_dict({**preset_options("quickstart", overrides), **overrides})
 
 
 # ------------------------------------------------------------------------------- command line
@@ -274,10 +294,9 @@ def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
 
     The preset is ``--preset``, else ``adapted`` with ``--config``, else ``quickstart`` for synthetic data (the
     no-argument run) and ``adapted`` for any other data; ``--preset paper`` is the paper's settings exactly. In the
-    presets with :data:`ADAPTED_STARTS`, ``--decoder-lr`` is :data:`DECODER_LR_SHARE` of ``--lr`` unless YAML or a
-    flag gives it. ``--resume`` of a run folder without ``--config``
-    starts from the run's own ``config.yaml`` (flat as written before the groups, or by group) instead
-    (returned as ``"resume"``).
+    presets with :data:`ADAPTED_STARTS`, the decoders' start follows the DepthNet (:func:`preset_options`).
+    ``--resume`` of a run folder without ``--config`` starts from the run's own ``config.yaml`` (flat as written
+    before the groups, or by group) instead (returned as ``"resume"``).
     """
     given: dict[str, Any] = {}
     for name in OPTIONS:
@@ -295,16 +314,17 @@ def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
             return TrainConfig.from_dict({**flatten_options(read_options(saved)), **given}), "resume"
     if preset is None:
         preset = "adapted" if config_file or given.get("data", "synthetic") != "synthetic" else "quickstart"
-    values = dict(PRESETS[preset])
+    own: dict[str, Any] = {}
     if config_file:
         try:
-            values.update(flatten_options(read_options(config_file)))
+            own.update(flatten_options(read_options(config_file)))
         except OptionTypeError as error:
             raise OptionTypeError(f"{config_file}: {error}") from None
-    values.update(given)
+    own.update(given)
+    values = {**preset_options(preset, own), **own}
     if not config_file:
-        return TrainConfig.from_dict(with_decoder_lr(values, preset)), preset
+        return TrainConfig.from_dict(values), preset
     try:
-        return TrainConfig.from_dict(with_decoder_lr(values, preset)), preset
+        return TrainConfig.from_dict(values), preset
     except OptionTypeError as error:
         raise OptionTypeError(f"{config_file}: {error}") from None
