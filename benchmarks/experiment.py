@@ -23,6 +23,7 @@ import torch
 from endodac_recipe.artifacts import model_of_run
 from endodac_recipe.config import ADAPTED_STARTS, TrainConfig
 from endodac_recipe.config import DECODER_LR_SHARE as RECIPE_DECODER_LR_SHARE
+from endodac_recipe.config import PAPER_STARTS as RECIPE_PAPER_STARTS
 from endodac_recipe.data import (
     ScaredDepthEvalDataset,
     SyntheticConfig,
@@ -73,14 +74,7 @@ ADAPTED: dict[str, Any] = dict(ADAPTED_STARTS)
 DECODER_LR_SHARE = RECIPE_DECODER_LR_SHARE
 #: EndoDAC as its paper and reference code set it up (random decoders, [source, target] pose pairs, pose output x
 #: 0.001, the appearance flow from random heads and every loss term, one learning rate).
-PAPER_STARTS: dict[str, Any] = dict(
-    decoder_init="random",
-    pose_input_order="source_target",
-    pose_scale=1e-3,
-    appearance_flow_init="default",
-    appearance_flow_loss="full",
-    decoder_lr=0.0,
-)
+PAPER_STARTS: dict[str, Any] = dict(RECIPE_PAPER_STARTS)  # the recipe's option defaults
 #: The trained rows and what each changes from the shared options, which start as :data:`ADAPTED` (``*_adapted``);
 #: ``endodac_published`` is EndoDAC as published (:data:`PAPER_STARTS`).
 ROWS: dict[str, dict[str, Any]] = {

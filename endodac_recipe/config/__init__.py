@@ -142,6 +142,9 @@ ADAPTED_STARTS: dict[str, Any] = dict(
     appearance_flow_init="zero",
     appearance_flow_loss="registration",
 )
+#: The paper's and the reference's values of the same options (and ``decoder_lr`` 0: one learning rate): the option
+#: defaults, ``--preset paper``.
+PAPER_STARTS: dict[str, Any] = {name: option_field(name).default for name in (*ADAPTED_STARTS, "decoder_lr")}
 #: The warm decoders' learning rate as a share of ``--lr`` in the presets with :data:`ADAPTED_STARTS` (``--decoder-lr``
 #: is that rate unless YAML or a flag gives it; chosen on the target's validation split, ``benchmarks/README.md``).
 DECODER_LR_SHARE = 0.01
@@ -199,7 +202,7 @@ def starts_of(config: "TrainConfig") -> str:
     with weights the decoders warm at their own rate, without them random at ``lr``), ``"paper"`` (the paper's, one
     learning rate), else ``"mixed"`` (some of each; the training summary says it)."""
     flat = config.flat()
-    paper = {name: option_field(name).default for name in (*ADAPTED_STARTS, "decoder_lr")}
+    paper = PAPER_STARTS
     decoders = ("depth-anything", True) if flat["weights"] else ("random", False)
     if (
         all(flat[name] == value for name, value in ADAPTED_STARTS.items() if name != "decoder_init")
