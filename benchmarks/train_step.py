@@ -56,6 +56,8 @@ VARIANTS_HERE = [
     # AdamW's per-tensor loop (torch's CPU default) in place of the fused kernel: the same update.
     ("default with the AdamW loop", {"fused": False}, True),
     ("default, lighting off", {}, False),
+    # a pose warm-up step (--depth-start): the DepthNet's forward without gradients, no step for it
+    ("default, DepthNet held (--depth-start)", {"depth_on": False}, True),
 ]
 
 
@@ -98,9 +100,12 @@ def _worker(spec: dict) -> None:
     torch.manual_seed(0)
     options = dict(spec["options"])
     fused = options.pop("fused", None)
+    depth_on = options.pop("depth_on", True)
     if "device" in inspect.signature(build_system).parameters:  # the layout is chosen for the device it trains on
         options["device"] = device
     system = build_system(config, **options).to(device)
+    if not depth_on:
+        system.depth_on = False
     # From 2026-12-22 build_optimizers takes the optimisation options; a --baseline-tree before that, the config.
     takes_group = "optimisation" in inspect.signature(build_optimizers).parameters
     main_opt, flow_opt = build_optimizers(system, config.optimisation if takes_group else config)

@@ -22,8 +22,9 @@ from endodac_recipe.config.groups import GROUPS, flatten_options
 
 def test_every_option_is_in_exactly_one_group() -> None:
     names = [name for group in OPTION_GROUPS.values() for name in group]
-    # 57 with --motion, --ssim-weight, --reprojection, --auto-mask, --intrinsics-verdict and --multiscale-loss
-    assert sorted(names) == sorted(OPTIONS) and len(names) == 57
+    # 58 with --motion, --ssim-weight, --reprojection, --auto-mask, --intrinsics-verdict, --multiscale-loss and
+    # --depth-start
+    assert sorted(names) == sorted(OPTIONS) and len(names) == 58
     assert len(names) == len(set(names)) and tuple(OPTION_GROUPS) == ("data", "model", "optimisation", "run")
     assert tuple(f.name for f in dataclasses.fields(TrainConfig)) == tuple(OPTION_GROUPS)
     for group, cls in GROUPS.items():  # each group's dataclass holds exactly its options

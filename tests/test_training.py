@@ -656,3 +656,23 @@ def test_warm_started_runs_of_one_seed_share_their_frozen_base(data: Path, tmp_p
             got = reloaded.depth(frames, mode="multiscale").disparities
         for w, g in zip(want, got):
             torch.testing.assert_close(g, w)
+
+
+def test_depth_start_holds_the_depth_net_while_the_pose_learns_and_then_trains_it(data: Path, tmp_path: Path) -> None:
+    """``--depth-start 2``: steps 1-2 change the pose net and leave every DepthNet tensor as it was (the DV-LoRA
+    schedule waits), step 3 trains the adapter; a resume keeps the schedule; the oracle, with no pose net, refuses."""
+    steps = dict(max_steps=3, warmup_steps=1, depth_start=2, lighting=False)
+    config = tiny_config(data, tmp_path / "run", **steps)
+    before = _initial_state(config)
+    held = train(config, stop_after=2, quiet=True)
+    system, _, saved = load_trained_system(tmp_path / "run")
+    changed = _changed_groups(before, system)
+    assert {group for group, values in changed.items() if True in values} == {"pose"}, changed
+    assert held.phase == "lora" and saved["phases"]["num_steps"] == 0  # the DepthNet has not taken a step
+    resumed = train(tiny_config(data, tmp_path / "run", resume=True, **steps), quiet=True)
+    system, _, saved = load_trained_system(tmp_path / "run")
+    changed = _changed_groups(before, system)
+    assert resumed.steps == 3 and saved["phases"]["num_steps"] == 1 and resumed.phase == "vector"
+    assert True in changed["B"] and True in changed["decoders"]  # its first step: the warm-up's A, B (B from 0)
+    with pytest.raises(ValueError, match="--motion ground-truth has no pose net"):
+        tiny_config(data, tmp_path / "oracle", motion="ground-truth", intrinsics="given", depth_start=2)

@@ -76,6 +76,11 @@ class TrainConfig:
                 "--motion ground-truth warps with the data's exact poses: it needs --data synthetic and "
                 f"--intrinsics given (got --data {data.kind}, --intrinsics {model.intrinsics})."
             )
+        if model.motion == "ground-truth" and self.optimisation.depth_start > 0:
+            raise ValueError(
+                f"--depth-start {self.optimisation.depth_start} holds the DepthNet while the pose net learns, but "
+                "--motion ground-truth has no pose net: nothing would train. Give --depth-start 0."
+            )
         # The ViT's default size follows the frame size: the only default that spans two groups.
         if not model.vit_height:
             model.vit_height = max(PATCH, round(data.height * 7 / 8 / PATCH) * PATCH)

@@ -247,6 +247,14 @@ class OptimisationOptions(_Group):
     warmup_steps: int = _option(
         5000, "DV-LoRA warm-up steps (A, B train), then u, v train (the paper: 5000).", minimum=0
     )
+    depth_start: int = _option(
+        0,
+        "Step from which the DepthNet trains; before it the DepthNet is held (its forward runs without gradients, "
+        "no adapter or decoder steps, the DV-LoRA phase schedule waits) while the Pose-Intrinsics net and the "
+        "lighting modules learn the motion from its depth: a pose warm-up (0: from the first step, as the paper). "
+        "The held steps count in --max-steps.",
+        minimum=0,
+    )
     appearance_flow_start: int = _option(
         0,
         "Step from which the appearance-flow network corrects the target; before it R = I_0 and the network does "

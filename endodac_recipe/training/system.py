@@ -154,6 +154,8 @@ class EndoDACSystem(nn.Module):
         #: False holds the appearance flow at zero (R = I_0; the transform network gets no gradient): the
         #: trainer sets it from ``--appearance-flow-start``.
         self.appearance_flow_on = True
+        #: False holds the DepthNet: its forward runs without gradients (a pose warm-up, ``--depth-start``).
+        self.depth_on = True
         #: What the appearance flow learns from (:data:`~endodac_recipe.objective.losses.AppearanceFlowLoss`).
         self.appearance_flow_loss: AppearanceFlowLoss = appearance_flow_loss
         self.learn_intrinsics = learn_intrinsics
@@ -226,7 +228,8 @@ class EndoDACSystem(nn.Module):
     def _main_stage(self, batch: TrainBatch) -> StageOutput:
         target, target_aug = batch.frame(0), batch.frame(0, augmented=True)
         h, w = target.shape[-2:]
-        disparities = self.depth(target_aug, mode="multiscale").disparities
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.depth_on):
+            disparities = self.depth(target_aug, mode="multiscale").disparities
         # each scale's depth at the frame's resolution (EndoDAC, monodepth2) or at its own (monodepth v1)
         sized = (lambda d: d) if self.multiscale_loss == "downsampled" else (lambda d: upsample_to(d, h, w))  # noqa: E731
         depths = [disp_to_depth(sized(d), self.min_depth, self.max_depth)[1] for d in disparities]

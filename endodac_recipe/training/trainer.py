@@ -268,13 +268,15 @@ class Trainer:
             self.accelerator.backward(flow_out.loss)
             self.flow_opt.step()
         self.system.appearance_flow_on = self.step >= self.config.optimisation.appearance_flow_start
+        depth_on = self.step >= self.config.optimisation.depth_start
+        self.system.depth_on = depth_on
         self.system.set_stage_modes("main")
         out = self.distributed(batch, "main")
         loss = self._finite(out, "main")
         self.main_opt.zero_grad(set_to_none=True)
         self.accelerator.backward(out.loss)
-        self.main_opt.step()
-        if self.phases is not None:
+        self.main_opt.step()  # a held DepthNet has no gradients: AdamW leaves its tensors as they are
+        if self.phases is not None and depth_on:  # DV-LoRA's schedule counts the steps the DepthNet trains
             self.phases.step()
         self.step += 1
         self.batch_in_epoch += 1
