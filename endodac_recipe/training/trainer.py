@@ -123,10 +123,9 @@ def prepare_run(
     base = folder.load_base_depth_net(options, seed) if config.run.resume else build_base_depth_net(options, seed)
     calibration, drawn = None, None
     if not config.model.weights and not config.run.resume:
-        # The random base as drawn, before the warm start below: the run folder keeps this one, so runs of one seed
-        # share one frozen DepthNet whatever frames calibrated their decoders (an export folder of several
-        # endoscopes, docs/guides/several-endoscopes.md), as runs from one weights file do. The warm-started
-        # decoders are the adapter's trained copies (PEFT's modules_to_save), saved with the checkpoint.
+        # The random base as drawn, before the warm start: runs of one seed then share one frozen DepthNet whatever
+        # frames calibrated their decoders (docs/guides/several-endoscopes.md), as runs from one weights file do;
+        # the warm-started decoders are the adapter's trained copies (PEFT's modules_to_save), in the checkpoint.
         drawn = {k: v.detach().clone() for k, v in base.state_dict().items()}
     if config.model.decoder_init == "depth-anything" and not config.run.resume:
         if dataset is None:
@@ -268,8 +267,7 @@ class Trainer:
             self.accelerator.backward(flow_out.loss)
             self.flow_opt.step()
         self.system.appearance_flow_on = self.step >= self.config.optimisation.appearance_flow_start
-        depth_on = self.step >= self.config.optimisation.depth_start
-        self.system.depth_on = depth_on
+        self.system.depth_on = depth_on = self.step >= self.config.optimisation.depth_start
         self.system.set_stage_modes("main")
         out = self.distributed(batch, "main")
         loss = self._finite(out, "main")
