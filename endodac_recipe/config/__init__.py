@@ -136,7 +136,7 @@ class TrainConfig:
 
 #: The starts measured to train on the synthetic testbed where the paper's do not (``benchmarks/README.md``, "What
 #: changed since the 60-step table" and "Why the lighting modules collapsed the depth"; the cpu table,
-#: ``benchmarks/results/paper_tables.json``; each listed with its measurement in ``docs/fidelity.md``): the
+#: ``benchmarks/results/paper_tables_cpu_partial.json``; each listed with its measurement in ``docs/fidelity.md``): the
 #: decoders from Depth Anything's own head, temporal pose pairs, the pose output x 0.01, the appearance flow from zero
 #: heads trained only on matching the registered source, and the warm decoders at :data:`DECODER_LR_SHARE` of
 #: ``--lr``. The ``quickstart`` and ``adapted`` presets start from them; ``paper`` (the dataclass defaults) does not.
@@ -207,18 +207,11 @@ def starts_of(config: "TrainConfig") -> str:
     with weights the decoders warm at their own rate, without them random at ``lr``), ``"paper"`` (the paper's, one
     learning rate), else ``"mixed"`` (some of each; the training summary says it)."""
     flat = config.flat()
-    paper = PAPER_STARTS
-    decoders = ("depth-anything", True) if flat["weights"] else ("random", False)
-    if (
-        all(flat[name] == value for name, value in ADAPTED_STARTS.items() if name != "decoder_init")
-        and (
-            flat["decoder_init"],
-            flat["decoder_lr"] > 0,
-        )
-        == decoders
-    ):
+    measured = all(flat[name] == value for name, value in ADAPTED_STARTS.items() if name != "decoder_init")
+    decoders = (flat["decoder_init"], flat["decoder_lr"] > 0)
+    if measured and decoders == (("depth-anything", True) if flat["weights"] else ("random", False)):
         return "adapted"
-    if all(flat[name] == value for name, value in paper.items()):
+    if all(flat[name] == value for name, value in PAPER_STARTS.items()):
         return "paper"
     return "mixed"
 
