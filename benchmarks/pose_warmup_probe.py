@@ -4,7 +4,10 @@
 
 ``DIR`` is a ``paper_tables.py --preset cpu`` output folder (its foundation 0 and target). The probe builds the
 ``no_lighting_adapted`` row of the cpu table (the measured starts, the lighting modules off) on pairs ``K`` frames
-apart, freezes the DepthNet at its warm start (no depth parameter trains: only the Pose-Intrinsics net does), trains
+apart, holds the DepthNet at its warm start (``--depth-start``: no depth parameter trains, only the Pose-Intrinsics
+net does; the run committed in ``results/ssl_diagnostics_basin.json`` came from an earlier form that froze the
+DepthNet's tensors by hand: DV-LoRA's phase switch at step 52 made its u, v trainable, but with B still at its zero
+start they change nothing the DepthNet outputs), trains
 ``N`` steps through the training step (``Trainer.train_step``), and every ``N / 6`` steps measures the pose net's
 motion against the truth on the target's validation split (``testbed.motion_direction``: the translation's cosine
 with the true one and the rotation, on pairs 1 and 6 frames apart) beside the learned translation / depth. It answers
@@ -42,12 +45,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     foundation = read_foundation(args.tables / "foundation")
     target = args.tables / "target"
     row = {**ROWS["no_lighting_adapted"], "frame_ids": [0, -args.spacing, args.spacing]}
+    # the DepthNet held at its warm start for the whole probe (--depth-start; one step more than the probe runs)
     config = experiment.row_config(row, preset, foundation, target, args.output, 0).with_options(
-        max_steps=args.steps, log_every=50, checkpoint_every=10**6
+        max_steps=args.steps + 1, depth_start=args.steps, log_every=50, checkpoint_every=10**6
     )
     trainer = Trainer(config, quiet=True)
-    for p in trainer.system.depth.parameters():  # the DepthNet held at its warm start: AdamW skips grad-less tensors
-        p.requires_grad_(False)
     adjacent, tables = replace(preset, target=replace(preset.target, spacing=1)), preset
     result: dict[str, Any] = {"steps": args.steps, "frame_ids": list(config.data.frame_ids), "curve": []}
     started = time.perf_counter()

@@ -324,6 +324,13 @@ def test_reconstructions_at_their_scale_are_compared_there_by_hand() -> None:
     errors = [np.abs(w_[1][0] - c).mean(0) for w_ in warped]  # (H/2, W/2) per source
     by_hand = np.mean([(e * weight).sum() / (weight.sum() * e.shape[0]) for e in errors])
     assert scale1 == pytest.approx(by_hand, rel=1e-5)
+    # at every scale a resized full-resolution image is the image pyramid's level (halved again and again)
+    from endodac_recipe.objective.losses import _resized
+    from endodac_recipe.training.system import image_pyramid
+
+    image = torch.rand(2, 3, 32, 48, generator=torch.Generator().manual_seed(1))
+    for s, level in enumerate(image_pyramid(image, 4)):
+        torch.testing.assert_close(_resized(image, level), level, rtol=0, atol=0)
     with pytest.raises(ValueError, match="at the frame's resolution"):
         ReprojectionTerms(
             target_pyramid=terms.target_pyramid,

@@ -101,8 +101,11 @@ def test_the_decoders_rate_follows_lr_unless_given(tmp_path: Path) -> None:
     config, _ = _resolve("--lr", "3e-4", "--decoder-lr", "5e-5", *weights)
     assert config.optimisation.decoder_lr == 5e-5
     yaml = tmp_path / "run.yaml"
-    yaml.write_text("lr: 4.0e-4\nweights: w.pth\n")
-    assert _resolve("--config", str(yaml))[0].optimisation.decoder_lr == pytest.approx(4e-6)
+    for written in ("4.0e-4", "4e-4"):  # YAML 1.2 reads 4e-4 (no dot) as text; the option converts it
+        yaml.write_text(f"lr: {written}\nweights: w.pth\n")
+        assert _resolve("--config", str(yaml))[0].optimisation.decoder_lr == pytest.approx(4e-6), written
+    config, _ = _resolve("--decoder-init", "random", *weights)  # random decoders asked for: one rate, the paper's
+    assert config.optimisation.decoder_lr == 0.0
     yaml.write_text("decoder_lr: 0.0\nweights: w.pth\n")  # one learning rate, as the paper: the rest measured
     config, _ = _resolve("--config", str(yaml))
     assert config.optimisation.decoder_lr == 0.0 and starts_of(config) == "mixed"

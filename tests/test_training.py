@@ -676,3 +676,5 @@ def test_depth_start_holds_the_depth_net_while_the_pose_learns_and_then_trains_i
     assert True in changed["B"] and True in changed["decoders"]  # its first step: the warm-up's A, B (B from 0)
     with pytest.raises(ValueError, match="--motion ground-truth has no pose net"):
         tiny_config(data, tmp_path / "oracle", motion="ground-truth", intrinsics="given", depth_start=2)
+    with pytest.raises(ValueError, match="it would never train"):
+        tiny_config(data, tmp_path / "never", max_steps=3, depth_start=3)

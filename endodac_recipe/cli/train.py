@@ -35,7 +35,8 @@ def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
         choices=list(PRESETS),
         help="Where the options start: quickstart (synthetic data, ViT-S, 60 steps), adapted (the paper's sizes with "
         "the measured starts) or paper (the paper's settings exactly). Both but paper start from the measured "
-        "starts (warm decoders at lr / 100, temporal pose pairs, pose x 0.01, appearance flow from zero). Default: "
+        "starts (temporal pose pairs, pose x 0.01, appearance flow from zero; with --weights, warm decoders at lr / "
+        "100). Default: "
         "quickstart for synthetic data without --config, else adapted.",
     )
     parser.add_argument("--config", help="YAML file of options (over the preset; flags given here override it).")

@@ -76,10 +76,16 @@ class TrainConfig:
                 "--motion ground-truth warps with the data's exact poses: it needs --data synthetic and "
                 f"--intrinsics given (got --data {data.kind}, --intrinsics {model.intrinsics})."
             )
-        if model.motion == "ground-truth" and self.optimisation.depth_start > 0:
+        start, steps = self.optimisation.depth_start, self.optimisation.max_steps
+        if model.motion == "ground-truth" and start > 0:
             raise ValueError(
-                f"--depth-start {self.optimisation.depth_start} holds the DepthNet while the pose net learns, but "
-                "--motion ground-truth has no pose net: nothing would train. Give --depth-start 0."
+                f"--depth-start {start} holds the DepthNet while the pose net learns, but --motion ground-truth "
+                "has no pose net to warm up. Give --depth-start 0."
+            )
+        if steps and start >= steps:
+            raise ValueError(
+                f"--depth-start {start} holds the DepthNet for the whole run (--max-steps {steps}): it would never "
+                "train. Give a --depth-start below --max-steps."
             )
         # The ViT's default size follows the frame size: the only default that spans two groups.
         if not model.vit_height:
@@ -230,9 +236,15 @@ def preset_options(preset: str, given: dict[str, Any]) -> dict[str, Any]:
     if not given.get("weights", values.get("weights")):
         values["decoder_init"] = "random"
         return values
+    if given.get("decoder_init", values["decoder_init"]) != "depth-anything":
+        return values  # random decoders asked for: one learning rate, as the paper's
     lr = given.get("lr", values.get("lr", option_field("lr").default))
-    if isinstance(lr, (int, float)) and not isinstance(lr, bool):  # a wrong type: TrainConfig.from_dict names it
-        values["decoder_lr"] = float(f"{float(lr) * DECODER_LR_SHARE:.6g}")
+    try:  # YAML reads 4e-4 (no dot) as text; TrainConfig.from_dict converts it, and names a wrong type
+        rate = float(lr) if not isinstance(lr, bool) else None
+    except (TypeError, ValueError):
+        rate = None
+    if rate is not None:
+        values["decoder_lr"] = float(f"{rate * DECODER_LR_SHARE:.6g}")
     return values
 
 

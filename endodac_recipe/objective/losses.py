@@ -252,12 +252,21 @@ def appearance_flow_smoothness(appearance_flow: Tensor, target: Tensor, registra
 
 
 def _resized(x: Tensor, like: Tensor) -> Tensor:
-    """``x`` (B, C, H, W) at ``like``'s resolution: itself when it has it, else resized with the antialiased bilinear
-    filter the image pyramid is built with (``training.system.image_pyramid``)."""
-    size = like.shape[-2:]
-    if x.shape[-2:] == size:
+    """``x`` (B, C, H, W) at ``like``'s resolution: itself when it has it, else as the image pyramid is built
+    (``training.system.image_pyramid``): halved again and again with an antialiased bilinear filter, each level
+    (H / 2^s, W / 2^s) from the one before, so a resized target matches the pyramid's level exactly."""
+    size = tuple(like.shape[-2:])
+    if tuple(x.shape[-2:]) == size:
         return x
-    return F.interpolate(x, size=tuple(size), mode="bilinear", antialias=True, align_corners=False)
+    h, w = x.shape[-2:]
+    level, s = x, 1
+    while h // 2**s >= size[0] and w // 2**s >= size[1]:
+        halved = (h // 2**s, w // 2**s)
+        level = F.interpolate(level, size=halved, mode="bilinear", antialias=True, align_corners=False)
+        if halved == size:
+            return level
+        s += 1
+    return F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
 
 
 def _target_at(pyramid: Sequence[Tensor], like: Tensor) -> Tensor:

@@ -122,7 +122,7 @@ def prepare_run(
     options, seed = config.model, config.optimisation.seed
     base = folder.load_base_depth_net(options, seed) if config.run.resume else build_base_depth_net(options, seed)
     calibration, drawn = None, None
-    if not config.model.weights and not config.run.resume:
+    if not config.model.weights and not config.run.resume and config.model.decoder_init == "depth-anything":
         # The random base as drawn, before the warm start: runs of one seed then share one frozen DepthNet whatever
         # frames calibrated their decoders (docs/guides/several-endoscopes.md), as runs from one weights file do;
         # the warm-started decoders are the adapter's trained copies (PEFT's modules_to_save), in the checkpoint.
