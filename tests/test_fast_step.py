@@ -282,3 +282,32 @@ def test_multiscale_loss_reaches_the_step_and_changes_only_the_coarse_scales(tmp
     assert build_system(config.with_options(multiscale_loss="downsampled")).multiscale_loss == "downsampled"
     with pytest.raises(ValueError, match=r"multiscale_loss: 'upsampled' -> 'downsampled'"):
         check_resumed_config(config.flat(), config.with_options(multiscale_loss="downsampled"), tmp_path / "checkpoint")
+
+
+def test_the_coarse_scales_warp_what_the_frame_warps(tmp_path) -> None:
+    """``--multiscale-loss downsampled``: scale s warps the source downsampled to it with K / 2^s; on a smooth image
+    and a sideways camera over a flat scene that is the full-resolution warp downsampled (a shift of n pixels is
+    n / 2^s there), to the pyramid filter's blur of the warp's border."""
+    from endodac_recipe.training.system import image_pyramid
+
+    config = quickstart_config(output_dir=str(tmp_path), height=64, width=96, lighting=False)
+    system = build_system(config.with_options(multiscale_loss="downsampled"))
+    ys, xs = torch.meshgrid(torch.linspace(0, 1, 64), torch.linspace(0, 1, 96), indexing="ij")
+    smooth = torch.stack([torch.sin(3 * xs + 1), torch.cos(2 * ys + 3 * xs), torch.sin(4 * ys)])[None] * 0.4 + 0.5
+    K = torch.tensor([[[0.8 * 96, 0, 48.0, 0], [0, 0.8 * 64, 32.0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    T = torch.eye(4)[None].clone()
+    T[0, 0, 3] = 0.1  # at depth 10: 0.8 * 96 * 0.1 / 10 = 0.77 px at the frame, 0.1 px at scale 3
+    depths = [torch.full((1, 1, 64 >> s, 96 >> s), 10.0) for s in range(4)]
+    coarse = system._warps(smooth, depths, K, torch.linalg.inv(K), T, 1)
+    system.multiscale_loss = "upsampled"
+    full = system._warps(smooth, [torch.full((1, 1, 64, 96), 10.0)], K, torch.linalg.inv(K), T, 1)[0]
+    for s, (got, want) in enumerate(zip(coarse, image_pyramid(full, 4))):
+        assert got.shape == want.shape == (1, 3, 64 >> s, 96 >> s)
+        inner = (slice(None), slice(None), slice(1, -1), slice(1, -1))  # the border: clamped differently per size
+        assert (got - want)[inner].abs().max() < 0.01, s
+    # and the shift is there: without it each scale differs from its warp by more
+    still = image_pyramid(smooth, 4)
+    assert all(
+        (c - w)[inner].abs().max() < (w - s_)[inner].abs().max()
+        for c, w, s_ in zip(coarse, image_pyramid(full, 4), still)
+    )
