@@ -7,9 +7,8 @@
 apart, holds the DepthNet at its warm start (``--depth-start``: no depth parameter trains, only the Pose-Intrinsics
 net does; the run committed in ``results/ssl_diagnostics_basin.json`` came from an earlier form that froze the
 DepthNet's tensors by hand: DV-LoRA's phase switch at step 52 made its u, v trainable, but with B still at its zero
-start they change nothing the DepthNet outputs), trains
-``N`` steps through the training step (``Trainer.train_step``), and every ``N / 6`` steps measures the pose net's
-motion against the truth on the target's validation split (``testbed.motion_direction``: the translation's cosine
+start they change nothing the DepthNet outputs), trains ``N`` steps in pieces of ``N / 6`` (each resuming the last,
+as ``experiment.train_with_curve`` does), and after each measures the pose net's motion against the truth on the target's validation split (``testbed.motion_direction``: the translation's cosine
 with the true one and the rotation, on pairs 1 and 6 frames apart) beside the learned translation / depth. It answers
 whether a pose warm-up before the joint training could bring the pose net to the motion (with the exact depth it
 does, in 1000-1500 steps: ``results/ssl_diagnostics_basin.json``). Writes ``RUN.json``.
@@ -30,7 +29,7 @@ import testbed
 
 import experiment
 from endodac_recipe.foundation import read_foundation
-from endodac_recipe.training import Trainer
+from endodac_recipe.training import TrainResult, train
 from experiment import PRESETS, ROWS
 
 
@@ -49,33 +48,25 @@ def main(argv: Optional[list[str]] = None) -> int:
     config = experiment.row_config(row, preset, foundation, target, args.output, 0).with_options(
         max_steps=args.steps + 1, depth_start=args.steps, log_every=50, checkpoint_every=10**6
     )
-    trainer = Trainer(config, quiet=True)
     adjacent, tables = replace(preset, target=replace(preset.target, spacing=1)), preset
     result: dict[str, Any] = {"steps": args.steps, "frame_ids": list(config.data.frame_ids), "curve": []}
     started = time.perf_counter()
 
-    def probe(step: int) -> None:
-        recent = trainer.motion[-50:]
+    def probe(step: int, run: TrainResult) -> None:
+        recent = run.curves["motion"][-50:]
         result["curve"].append({
             "step": step,
-            "spacing_1": testbed.motion_direction(trainer.system.pose, target, adjacent),
-            "spacing_6": testbed.motion_direction(trainer.system.pose, target, tables),
+            "spacing_1": testbed.motion_direction(run.system.pose, target, adjacent),
+            "spacing_6": testbed.motion_direction(run.system.pose, target, tables),
             "translation_over_depth": float(np.mean(recent)) if recent else None,
             "seconds": time.perf_counter() - started,
         })  # fmt: skip
         print(json.dumps(result["curve"][-1]), flush=True)
 
-    probe(0)
+    probe(0, experiment.start_only(config))  # a checkpoint at step 0; each piece below resumes the last
     every = max(1, args.steps // 6)
-    while trainer.step < args.steps:
-        for batch in trainer._epoch_batches():
-            trainer.train_step(batch)
-            if trainer.batch_in_epoch >= trainer.steps_per_epoch:
-                trainer.end_epoch()
-            if trainer.step % every == 0:
-                probe(trainer.step)
-            if trainer.step >= args.steps:
-                break
+    for stop in [*range(every, args.steps, every), args.steps]:
+        probe(stop, train(experiment.resumed(config), stop_after=stop, quiet=True))
     result["true_translation_over_depth"] = {
         "spacing_1": testbed.true_motion_ratio(target, adjacent),
         "spacing_6": testbed.true_motion_ratio(target, tables),

@@ -334,10 +334,9 @@ def resolve_arguments(args: argparse.Namespace) -> tuple[TrainConfig, str]:
         except OptionTypeError as error:
             raise OptionTypeError(f"{config_file}: {error}") from None
     own.update(given)
-    values = {**preset_options(preset, own), **own}
-    if not config_file:
-        return TrainConfig.from_dict(values), preset
     try:
-        return TrainConfig.from_dict(values), preset
+        return TrainConfig.from_dict({**preset_options(preset, own), **own}), preset
     except OptionTypeError as error:
+        if not config_file:
+            raise
         raise OptionTypeError(f"{config_file}: {error}") from None

@@ -23,6 +23,7 @@ _MODULES: dict[str, tuple[str, ...]] = {
         "disp_to_depth",
         "flow_warp",
         "full_precision",
+        "image_pyramid",
         "intrinsics_matrix",
         "invert_intrinsics",
         "occlusion_mask_from_flow",

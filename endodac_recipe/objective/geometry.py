@@ -38,6 +38,7 @@ __all__ = [
     "disp_to_depth",
     "flow_warp",
     "full_precision",
+    "image_pyramid",
     "intrinsics_matrix",
     "invert_intrinsics",
     "occlusion_mask_from_flow",
@@ -327,6 +328,21 @@ def intrinsics_matrix(focal: Tensor, principal: Tensor) -> Tensor:
     _check_same("focal", b, "principal", b_p, "the batch size")
     top = torch.cat([torch.diag_embed(focal), principal.unsqueeze(-1)], dim=-1)  # (B, 2, 3)
     return _homogeneous(F.pad(top, (0, 0, 0, 1)) + F.pad(top.new_ones(1, 1), (2, 0, 2, 0)))
+
+
+def image_pyramid(image: Tensor, num_scales: int) -> tuple[Tensor, ...]:
+    """color(0, s) for s = 0..S-1: each scale halves the previous one with an antialiased bilinear filter.
+
+    (B, C, H, W) → S tensors (B, C, H/2^s, W/2^s). The reference resamples each scale from the previous
+    one with PIL's LANCZOS; an antialiased bilinear filter is the tensor-side equivalent used here.
+    """
+    levels = [image]
+    h, w = image.shape[-2:]
+    for s in range(1, num_scales):
+        levels.append(
+            F.interpolate(levels[-1], size=(h // 2**s, w // 2**s), mode="bilinear", antialias=True, align_corners=False)
+        )
+    return tuple(levels)
 
 
 @full_precision

@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from endodac_recipe.objective.geometry import check_shape, full_precision
+from endodac_recipe.objective.geometry import check_shape, full_precision, image_pyramid
 from endodac_recipe.objective.loss_terms import (
     LightingTerms,
     LossWeights,
@@ -252,20 +252,13 @@ def appearance_flow_smoothness(appearance_flow: Tensor, target: Tensor, registra
 
 
 def _resized(x: Tensor, like: Tensor) -> Tensor:
-    """``x`` (B, C, H, W) at ``like``'s resolution: itself when it has it, else as the image pyramid is built
-    (``training.system.image_pyramid``): halved again and again with an antialiased bilinear filter, each level
-    (H / 2^s, W / 2^s) from the one before, so a resized target matches the pyramid's level exactly."""
-    size = tuple(like.shape[-2:])
-    if tuple(x.shape[-2:]) == size:
-        return x
+    """``x`` (B, C, H, W) at ``like``'s resolution: itself when it has it, else its :func:`image_pyramid` level of
+    that size (so a resized target is the pyramid's level exactly), else one antialiased bilinear resize."""
     h, w = x.shape[-2:]
-    level, s = x, 1
-    while h // 2**s >= size[0] and w // 2**s >= size[1]:
-        halved = (h // 2**s, w // 2**s)
-        level = F.interpolate(level, size=halved, mode="bilinear", antialias=True, align_corners=False)
-        if halved == size:
-            return level
-        s += 1
+    size = tuple(like.shape[-2:])
+    scales = [s for s in range(max(h, w).bit_length()) if (h // 2**s, w // 2**s) == size]
+    if scales:
+        return image_pyramid(x, scales[0] + 1)[-1]
     return F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
 
 

@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 from typing import Literal, Optional
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from endodac_recipe.config import TrainConfig
@@ -45,6 +44,8 @@ from endodac_recipe.objective import (
     Reprojection,
     ReprojectionTerms,
     disp_to_depth,
+    image_pyramid,
+    invert_intrinsics,
     main_loss,
     main_loss_without_lighting,
     position_loss,
@@ -81,21 +82,6 @@ class StageOutput:
     warped: list[Tensor] = field(default_factory=list)
     motion: Optional[Tensor] = None
     refined_change: Optional[Tensor] = None
-
-
-def image_pyramid(image: Tensor, num_scales: int = NUM_SCALES) -> tuple[Tensor, ...]:
-    """color(0, s) for s = 0..S-1: each scale halves the previous one with an antialiased bilinear filter.
-
-    (B, 3, H, W) → S tensors (B, 3, H/2^s, W/2^s). The reference resamples each scale from the previous
-    one with PIL's LANCZOS; an antialiased bilinear filter is the tensor-side equivalent used here.
-    """
-    levels = [image]
-    h, w = image.shape[-2:]
-    for s in range(1, num_scales):
-        levels.append(
-            F.interpolate(levels[-1], size=(h // 2**s, w // 2**s), mode="bilinear", antialias=True, align_corners=False)
-        )
-    return tuple(levels)
 
 
 class EndoDACSystem(nn.Module):
@@ -222,7 +208,7 @@ class EndoDACSystem(nn.Module):
         if not self.lighting:
             raise ValueError("the flow stage needs the lighting modules (lighting is off)")
         lighting = self._lighting_terms(batch, "flow")
-        breakdown = position_loss(image_pyramid(batch.frame(0)), lighting, self.weights)
+        breakdown = position_loss(image_pyramid(batch.frame(0), NUM_SCALES), lighting, self.weights)
         return StageOutput(loss=breakdown.total, breakdown=breakdown)
 
     def _main_stage(self, batch: TrainBatch) -> StageOutput:
@@ -231,11 +217,11 @@ class EndoDACSystem(nn.Module):
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.depth_on):
             disparities = self.depth(target_aug, mode="multiscale").disparities
         # each scale's depth at the frame's resolution (EndoDAC, monodepth2) or at its own (monodepth v1)
-        sized = (lambda d: d) if self.multiscale_loss == "downsampled" else (lambda d: upsample_to(d, h, w))  # noqa: E731
-        depths = [disp_to_depth(sized(d), self.min_depth, self.max_depth)[1] for d in disparities]
+        at = disparities if self.multiscale_loss == "downsampled" else [upsample_to(d, h, w) for d in disparities]
+        depths = [disp_to_depth(d, self.min_depth, self.max_depth)[1] for d in at]
         warped, used_K, T = self._reproject_batched(batch, target_aug, depths)
         reprojection = ReprojectionTerms(
-            target_pyramid=image_pyramid(target),
+            target_pyramid=image_pyramid(target, NUM_SCALES),
             disparities=tuple(disparities),
             reprojected=tuple(warped),
             sources=tuple(batch.frame(f) for f in self._sources(batch)) if self.auto_mask else (),
@@ -309,7 +295,7 @@ class EndoDACSystem(nn.Module):
             else:
                 K_s = K.clone()
                 K_s[:, :2] /= 2**s
-                inv_K_s = torch.linalg.inv(K_s)
+                inv_K_s = invert_intrinsics(K_s)
             warped.append(warp_image(image, depth.repeat(n, 1, 1, 1), K_s, inv_K_s, T).image)
         return warped
 
