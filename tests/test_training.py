@@ -19,6 +19,7 @@ from endodac_recipe.atomic_files import load_checkpoint, save_checkpoint
 from endodac_recipe.cli.train import build_parser as train_parser
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, TrainConfig, resolve_arguments
 from endodac_recipe.data.errors import DataError
+from endodac_recipe.pipeline import UNRECORDED_PRESET
 from endodac_recipe.run_folder import RunFolder as RunFiles
 from endodac_recipe.training.optimisers import fused_adamw_runs_on
 from endodac_recipe.training.system import build_system
@@ -403,6 +404,8 @@ def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_p
     summary = json.loads((run / "training_summary.json").read_text())
     assert summary["note"] == RANDOM_WEIGHTS_NOTE
     assert summary["starts"] == "adapted" and "starts: adapted (the measured starts" in first.stdout
+    # the preset the options started from (synthetic data, no --config: the quickstart), kept by a resume
+    assert summary["preset"] == "quickstart" and first.stdout.startswith("preset quickstart:")
     exported = json.loads((run / "export" / "endodac_export.json").read_text())["adapters"]["default"]
     assert exported["intrinsics"] is not None and len(exported["intrinsics"]) == 4
     again = _cli("--output-dir", str(run), "--resume", "--max-steps", "3", cwd=tmp_path)
@@ -410,7 +413,13 @@ def test_resume_from_the_command_line_continues_and_re_exports(data: Path, tmp_p
     assert load_checkpoint(RunFiles(run).checkpoint)["step"] == 3
     info = (run / "export" / "endodac_export.json").read_text()
     assert '"step": 3' in info
-    changed = _cli("--output-dir", str(run), "--resume", "--max-steps", "4", "--lr", "0.5", cwd=tmp_path)
+    resumed = json.loads((run / "training_summary.json").read_text())
+    assert resumed["steps"] == 3 and resumed["preset"] == "quickstart" and resumed["starts"] == "adapted"
+    # a run killed before its summary was written: resumed, it says the preset is not known
+    (run / "training_summary.json").unlink()
+    assert _cli("--output-dir", str(run), "--resume", "--max-steps", "4", cwd=tmp_path).returncode == 0
+    assert json.loads((run / "training_summary.json").read_text())["preset"] == UNRECORDED_PRESET
+    changed = _cli("--output-dir", str(run), "--resume", "--max-steps", "5", "--lr", "0.5", cwd=tmp_path)
     assert changed.returncode != 0 and "other options" in changed.stderr
 
 

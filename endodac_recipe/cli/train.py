@@ -59,7 +59,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = PROG) -> int:
     from endodac_recipe.training import TrainingDivergedError
 
     try:
-        train_evaluate_export(config, command=command)
+        train_evaluate_export(config, command=command, preset=preset)
     except (TrainingDivergedError, FileExistsError, FileNotFoundError, ValueError) as error:
         # Bad input and a diverged run end with the message, not a traceback (DataError is a ValueError).
         print(f"error: {error}", file=sys.stderr)

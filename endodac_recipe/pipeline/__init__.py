@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 from endodac_recipe.front_doors import front_door
 
 #: The names other packages use, by the module that holds them.
-_MODULES: dict[str, tuple[str, ...]] = {"end_to_end": ("train_evaluate_export",)}
+_MODULES: dict[str, tuple[str, ...]] = {"end_to_end": ("UNRECORDED_PRESET", "train_evaluate_export")}
 if TYPE_CHECKING:  # type checkers and the API pages read the modules themselves
     from .end_to_end import *  # noqa: F403
 

@@ -7,6 +7,7 @@ run's ``export/`` and swapped in, so a failed export (a full disk) leaves the pr
 
 from __future__ import annotations
 
+import json
 import shutil
 import tempfile
 from pathlib import Path
@@ -15,18 +16,25 @@ from typing import Optional
 from accelerate import PartialState
 
 from endodac_recipe.artifacts import export_run, model_of_run, print_sizes
+from endodac_recipe.atomic_files import write_text_atomic
 from endodac_recipe.config import RANDOM_WEIGHTS_NOTE, STARTS_SUMMARIES, TrainConfig, starts_of
 from endodac_recipe.evaluation import TRAINING_FLAGS, NoEvaluationData, evaluation_data, score_model
-from endodac_recipe.run_folder import TrainedRun
+from endodac_recipe.run_folder import RunFolder, TrainedRun
 from endodac_recipe.training import train
 
 
-def train_evaluate_export(config: TrainConfig, command: Optional[str] = None, quiet: bool = False) -> dict[str, Path]:
+def train_evaluate_export(
+    config: TrainConfig, command: Optional[str] = None, quiet: bool = False, preset: Optional[str] = None
+) -> dict[str, Path]:
     """Train, then (main process only) evaluate and export. Returns the paths it wrote.
 
     Evaluation and export take the networks just trained, in memory, not a reload of the last checkpoint
     (which holds the same tensors); the model card takes the evaluation report, not the file it wrote.
+    ``preset``: the preset the options started from (``endodac train --preset``), written into
+    ``training_summary.json``; ``"resume"`` (the run's own options) keeps the name the run's summary has.
     """
+    if preset == "resume":  # read before training rewrites the summary
+        preset = _summary(RunFolder(Path(config.run.output_dir))).get("preset", UNRECORDED_PRESET)
     result = train(config, quiet=quiet)
     trained = result.trained
     folder = trained.folder
@@ -38,6 +46,9 @@ def train_evaluate_export(config: TrainConfig, command: Optional[str] = None, qu
     }
     if not PartialState().is_main_process:
         return written
+    if preset is not None:
+        # The trainer sees options, not where they came from: the preset's name joins its summary here.
+        write_text_atomic(folder.summary, json.dumps({**_summary(folder), "preset": preset}, indent=2))
     print(
         f"trained {result.steps} steps in {result.seconds:.0f} s; phase {result.phase}; photometric loss "
         f"{result.photometric_start:.4f} -> {result.photometric_end:.4f}"
@@ -54,6 +65,15 @@ def train_evaluate_export(config: TrainConfig, command: Optional[str] = None, qu
     for name, path in written.items():
         print(f"  {name:12s} {path}")
     return written
+
+
+#: The summary's ``preset`` of a resumed run whose first part wrote no summary (killed before its end, or started
+#: before the preset was recorded): its options are its ``config.yaml``; ``starts`` says which starts they are.
+UNRECORDED_PRESET = "resume (the first part's preset was not recorded; the options are the run's config.yaml)"
+
+
+def _summary(folder: RunFolder) -> dict:
+    return json.loads(folder.summary.read_text()) if folder.summary.is_file() else {}
 
 
 def _evaluate_after_training(trained: TrainedRun, config: TrainConfig, written: dict[str, Path]) -> Optional[str]:

@@ -9,7 +9,7 @@ The folder of a run::
                                      intrinsics it warps with (:class:`~endodac_recipe.run_folder.RunDescription`)
     tensorboard/                     logs
     metrics.json, metrics.md         evaluation (:mod:`endodac_recipe.evaluation`)
-    training_summary.json            steps, losses, time; how the DepthNet started
+    training_summary.json            steps, losses, time; how the DepthNet started; the preset and the starts
     export/                          the adapter export (:mod:`endodac_recipe.artifacts`)
 
 Training writes it (:mod:`endodac_recipe.training`); evaluation, the export and inference read it. Within one
