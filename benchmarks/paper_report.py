@@ -127,9 +127,11 @@ def figure(path: Path, result: dict[str, Any], runs: dict[str, list[dict[str, An
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_e, ax_v, ax_p) = plt.subplots(1, 3, figsize=(18, 5), constrained_layout=True)
     decided = [e for e in result["expectations"] if e["decided"] and e["metric"] == "abs_rel"]
-    labels = [f"{e['better']}\n< {e['worse']}\n({e['protocol'][:7]})" for e in decided]
+    # one line per ordering, the figure as tall as the orderings need (19 in the cpu table)
+    height = max(5.0, 0.3 * len(decided) + 1.0)
+    fig, (ax_e, ax_v, ax_p) = plt.subplots(1, 3, figsize=(20, height), constrained_layout=True)
+    labels = [f"{e['better']} < {e['worse']} ({e['protocol'].replace('_', '-')})" for e in decided]
     y = np.arange(len(decided))
     for i, e in enumerate(decided):
         low, high = e["ci95"]
@@ -137,7 +139,7 @@ def figure(path: Path, result: dict[str, Any], runs: dict[str, list[dict[str, An
         ax_e.errorbar(e["difference"], i, xerr=[[e["difference"] - low], [high - e["difference"]]], fmt="o",
                       color=colour, capsize=3)  # fmt: skip
     ax_e.axvline(0.0, color="black", linewidth=0.8)
-    ax_e.set_yticks(y, labels, fontsize=6)
+    ax_e.set_yticks(y, labels, fontsize=7)
     ax_e.set(xlabel="Abs Rel difference (worse - better), 95 % interval", title="orderings (green: holds)")
     zero = {r["foundation"]: r["val"]["aligned"] for r in runs.get("zero_shot", [])}
     warmup = result["warmup_steps"]

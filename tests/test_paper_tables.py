@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from recipe_fixtures import load_benchmark
@@ -95,3 +96,71 @@ def test_smoke_preset_decides_every_ordering_with_an_interval(tmp_path):
     reused = {r["variant"]: r for r in json.loads((out / "paper_tables.json").read_text())["rows"]}
     assert reused["endodac_adapted"]["median_scaled"] == rows["endodac_adapted"]["median_scaled"]
     assert "foundation depth" not in again.stderr
+
+
+def _committed_runs(tables) -> dict[str, list[dict]]:
+    """The committed cpu table's runs, read from ``benchmarks/results/paper_tables_cpu_rows/`` as ``run_variant``
+    reads them from ``DIR/rows/`` (each record with its variant, foundation, seed and name)."""
+    preset, folder = tables.PRESETS["cpu"], ROOT / "benchmarks" / "results" / "paper_tables_cpu_rows"
+    runs = {}
+    for variant in tables.VARIANTS:
+        runs[variant] = []
+        for f, s in tables.grid(variant, preset):
+            name = tables.run_name(variant, f, s, preset)
+            record = json.loads((folder / f"{name}.json").read_text())
+            runs[variant].append({**record, "variant": variant, "foundation": f, "seed": s, "name": name})
+    return runs
+
+
+def test_the_committed_cpu_table_is_what_its_committed_rows_give():
+    """``benchmarks/results/paper_tables.json``: every registered row ran at the registered budget; its rows,
+    orderings, intrinsics check and times to beat zero-shot are recomputed from the committed row files; each
+    ordering's mean difference is recomputed by hand (per sequence, cell by cell) and holds exactly when its
+    interval excludes 0."""
+    tables = _paper_tables()
+    preset = tables.PRESETS["cpu"]
+    result = json.loads((ROOT / "benchmarks" / "results" / "paper_tables.json").read_text())
+    assert result["preset"] == "cpu" and result["registered"] == preset.registered
+    assert result["steps"] == 400 and result["warmup_steps"] == 52
+    runs = _committed_runs(tables)
+    for variant, records in runs.items():
+        expected = (
+            1 if variant == "constant" else 2 if variant == "zero_shot" else 4 if variant in tables.COMPARED else 2
+        )
+        assert len(records) == expected, variant
+        for record in records:
+            if variant in tables.TRAINED:
+                assert (record["steps"], record["warmup_steps"]) == (400, 52), record["name"]
+                assert record["curve"]["val"][-1]["step"] == 400  # the last checkpoint is the one scored
+    full_lr = result["full_learning_rate"]
+    assert full_lr["chosen"] == 2e-6 and min(full_lr["trials_val_abs_rel_mean"].values()) == pytest.approx(
+        full_lr["trials_val_abs_rel_mean"]["2e-06"]
+    )
+    assert all((r["lr"], r["options"]["decoder_lr"]) == (2e-6, 2e-8) for r in runs["full_adapted"])
+    for variant in ("endodac_adapted", "endodac_published"):  # each row with its starts
+        starts = tables.experiment.ADAPTED if variant == "endodac_adapted" else tables.experiment.PAPER_STARTS
+        assert all(r["options"][k] == starts[k] for r in runs[variant] for k in starts if k != "decoder_lr"), variant
+    assert result["rows"] == [tables.summarise(v, r) for v, r in runs.items()]
+    assert result["expectations"] == tables.decide(runs)
+    assert result["intrinsics"] == tables.intrinsics_check({r["variant"]: r for r in result["rows"]})
+    assert result["time_to_beat_zero_shot_steps"] == {
+        k: (v["steps"] if v else None) for k, v in tables.times_to_beat(runs).items()
+    }
+    for entry in result["expectations"]:
+        higher_better = entry["metric"] == "a1"
+        cells = []
+        for worse in runs[entry["worse"]]:
+            for better in runs[entry["better"]]:
+                if better["foundation"] != worse["foundation"] and None not in (
+                    better["foundation"],
+                    worse["foundation"],
+                ):
+                    continue
+                if better["seed"] != worse["seed"] and None not in (better["seed"], worse["seed"]):
+                    continue
+                for sequence, scores in worse["per_sequence"][entry["protocol"]].items():
+                    gap = scores[entry["metric"]] - better["per_sequence"][entry["protocol"]][sequence][entry["metric"]]
+                    cells.append(-gap if higher_better else gap)
+        assert entry["difference"] == pytest.approx(float(np.mean(cells)), rel=1e-9), entry
+        low, high = entry["ci95"]
+        assert low <= entry["difference"] <= high and entry["holds"] == (low > 0)

@@ -142,7 +142,7 @@ class TrainConfig:
 
 #: The starts measured to train on the synthetic testbed where the paper's do not (``benchmarks/README.md``, "What
 #: changed since the 60-step table" and "Why the lighting modules collapsed the depth"; the cpu table,
-#: ``benchmarks/results/paper_tables_cpu_partial.json``; each listed with its measurement in ``docs/fidelity.md``): the
+#: ``benchmarks/results/paper_tables.json``; each listed with its measurement in ``docs/fidelity.md``): the
 #: decoders from Depth Anything's own head, temporal pose pairs, the pose output x 0.01, the appearance flow from zero
 #: heads trained only on matching the registered source, and the warm decoders at :data:`DECODER_LR_SHARE` of
 #: ``--lr``. The ``quickstart`` and ``adapted`` presets start from them; ``paper`` (the dataclass defaults) does not.
