@@ -128,19 +128,22 @@ def figure(path: Path, result: dict[str, Any], runs: dict[str, list[dict[str, An
     import matplotlib.pyplot as plt
 
     decided = [e for e in result["expectations"] if e["decided"] and e["metric"] == "abs_rel"]
-    # one line per ordering, the figure as tall as the orderings need (19 in the cpu table)
+    # one line per ordering, the figure as tall as the orderings need
     height = max(5.0, 0.3 * len(decided) + 1.0)
     fig, (ax_e, ax_v, ax_p) = plt.subplots(1, 3, figsize=(20, height), constrained_layout=True)
     labels = [f"{e['better']} < {e['worse']} ({e['protocol'].replace('_', '-')})" for e in decided]
     y = np.arange(len(decided))
     for i, e in enumerate(decided):
         low, high = e["ci95"]
-        colour = "#2a9d8f" if e["holds"] else "#e76f51"
+        colour = "#2a9d8f" if e["holds"] else "#457b9d" if high < 0 else "#e76f51"  # blue: the reverse holds
         ax_e.errorbar(e["difference"], i, xerr=[[e["difference"] - low], [high - e["difference"]]], fmt="o",
                       color=colour, capsize=3)  # fmt: skip
     ax_e.axvline(0.0, color="black", linewidth=0.8)
     ax_e.set_yticks(y, labels, fontsize=7)
-    ax_e.set(xlabel="Abs Rel difference (worse - better), 95 % interval", title="orderings (green: holds)")
+    ax_e.set(
+        xlabel="Abs Rel difference (worse - better), 95 % interval",
+        title="orderings (green: holds; blue: the reverse holds)",
+    )
     zero = {r["foundation"]: r["val"]["aligned"] for r in runs.get("zero_shot", [])}
     warmup = result["warmup_steps"]
     for r in runs.get("endodac_adapted", []):

@@ -98,6 +98,23 @@ def test_smoke_preset_decides_every_ordering_with_an_interval(tmp_path):
     assert "foundation depth" not in again.stderr
 
 
+def _assert_close(stated, recomputed, where: str = "") -> None:
+    """``stated`` equals ``recomputed`` key by key and item by item, floats to 1e-9 (another numpy may sum in
+    another order)."""
+    if isinstance(stated, dict):
+        assert isinstance(recomputed, dict) and stated.keys() == recomputed.keys(), where
+        for key in stated:
+            _assert_close(stated[key], recomputed[key], f"{where}.{key}")
+    elif isinstance(stated, (list, tuple)):
+        assert isinstance(recomputed, (list, tuple)) and len(stated) == len(recomputed), where
+        for i, (a, b) in enumerate(zip(stated, recomputed)):
+            _assert_close(a, b, f"{where}[{i}]")
+    elif isinstance(stated, float) and not isinstance(recomputed, bool):
+        assert recomputed == pytest.approx(stated, rel=1e-9, abs=1e-12), where
+    else:
+        assert stated == recomputed, where
+
+
 def _committed_runs(tables) -> dict[str, list[dict]]:
     """The committed cpu table's runs, read from ``benchmarks/results/paper_tables_cpu_rows/`` as ``run_variant``
     reads them from ``DIR/rows/`` (each record with its variant, foundation, seed and name)."""
@@ -132,20 +149,33 @@ def test_the_committed_cpu_table_is_what_its_committed_rows_give():
             if variant in tables.TRAINED:
                 assert (record["steps"], record["warmup_steps"]) == (400, 52), record["name"]
                 assert record["curve"]["val"][-1]["step"] == 400  # the last checkpoint is the one scored
+    # full's rate scan, from its own row files: the lowest mean of the two validation Abs Rel wins; the winning
+    # rate's run on the first foundation and seed repeats the scan's run (all but its timing)
+    folder = ROOT / "benchmarks" / "results" / "paper_tables_cpu_rows"
+    trials = {}
+    for lr in tables.FULL_LEARNING_RATES:
+        record = json.loads((folder / f"full_adapted-lr{lr:g}-f0-s0-400steps.json").read_text())
+        trials[f"{lr:g}"] = float(np.mean([record["val"][p] for p in tables.PROTOCOLS]))
     full_lr = result["full_learning_rate"]
-    assert full_lr["chosen"] == 2e-6 and min(full_lr["trials_val_abs_rel_mean"].values()) == pytest.approx(
-        full_lr["trials_val_abs_rel_mean"]["2e-06"]
-    )
+    assert full_lr["trials_val_abs_rel_mean"] == pytest.approx(trials, rel=1e-12) and full_lr["chosen"] == 2e-6
+    assert min(trials, key=trials.get) == "2e-06"
+    scan = json.loads((folder / "full_adapted-lr2e-06-f0-s0-400steps.json").read_text())
+    run = json.loads((folder / "full_adapted-f0-s0-400steps.json").read_text())
+    for record in (scan, run):
+        record.pop("train_minutes"), record["curve"].pop("seconds")
+    assert scan == run
     assert all((r["lr"], r["options"]["decoder_lr"]) == (2e-6, 2e-8) for r in runs["full_adapted"])
     for variant in ("endodac_adapted", "endodac_published"):  # each row with its starts
         starts = tables.experiment.ADAPTED if variant == "endodac_adapted" else tables.experiment.PAPER_STARTS
         assert all(r["options"][k] == starts[k] for r in runs[variant] for k in starts if k != "decoder_lr"), variant
-    assert result["rows"] == [tables.summarise(v, r) for v, r in runs.items()]
-    assert result["expectations"] == tables.decide(runs)
-    assert result["intrinsics"] == tables.intrinsics_check({r["variant"]: r for r in result["rows"]})
-    assert result["time_to_beat_zero_shot_steps"] == {
-        k: (v["steps"] if v else None) for k, v in tables.times_to_beat(runs).items()
-    }
+    _assert_close(result["rows"], [tables.summarise(v, r) for v, r in runs.items()])
+    _assert_close(result["expectations"], tables.decide(runs))
+    _assert_close(result["intrinsics"], tables.intrinsics_check({r["variant"]: r for r in result["rows"]}))
+    times = tables.times_to_beat(runs)
+    _assert_close(result["time_to_beat_zero_shot_steps"], {k: (v["steps"] if v else None) for k, v in times.items()})
+    _assert_close(
+        result["time_to_beat_zero_shot_minutes"], {k: (v["minutes"] if v else None) for k, v in times.items()}
+    )
     for entry in result["expectations"]:
         higher_better = entry["metric"] == "a1"
         cells = []

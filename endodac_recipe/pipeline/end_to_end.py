@@ -31,10 +31,12 @@ def train_evaluate_export(
     Evaluation and export take the networks just trained, in memory, not a reload of the last checkpoint
     (which holds the same tensors); the model card takes the evaluation report, not the file it wrote.
     ``preset``: the preset the options started from (``endodac train --preset``), written into
-    ``training_summary.json``; ``"resume"`` (the run's own options) keeps the name the run's summary has.
+    ``training_summary.json``; ``"resume"`` (the run's own options), or no preset on a resumed run, keeps the name
+    the run's summary has.
     """
-    if preset == "resume":  # read before training rewrites the summary
-        preset = _summary(RunFolder(Path(config.run.output_dir))).get("preset", UNRECORDED_PRESET)
+    if preset == "resume" or (preset is None and config.run.resume):  # read before training rewrites the summary
+        previous = _summary(RunFolder(Path(config.run.output_dir))).get("preset")
+        preset = previous or (UNRECORDED_PRESET if preset == "resume" else None)
     result = train(config, quiet=quiet)
     trained = result.trained
     folder = trained.folder
