@@ -530,3 +530,17 @@ def test_the_pipeline_measures_the_intrinsics_once_and_the_export_reads_them(
     assert info["input_size"] == [64, 96] and info["adapters"]["default"]["step"] == 1
     card = (written["export"] / "README.md").read_text()
     assert "## Training configuration" in card and "height: 64" in card and "## Metrics" in card
+
+
+def test_the_summary_names_the_preset_and_a_resume_through_the_api_keeps_it(data: Path, tmp_path: Path) -> None:
+    """``train_evaluate_export(config, preset=...)`` writes the preset into ``training_summary.json``; resumed without
+    one (the API, not the CLI), the run keeps the name its summary has."""
+    run = tmp_path / "run"
+    train_evaluate_export(tiny_config(data, run, max_steps=1, lighting=False), quiet=True, preset="adapted")
+    assert json.loads(RunFolder(run).summary.read_text())["preset"] == "adapted"
+    train_evaluate_export(tiny_config(data, run, max_steps=2, lighting=False, resume=True), quiet=True)
+    resumed = json.loads(RunFolder(run).summary.read_text())
+    assert resumed["steps"] == 2 and resumed["preset"] == "adapted"
+    # a fresh run through the API with no preset names none
+    train_evaluate_export(tiny_config(data, tmp_path / "other", max_steps=1, lighting=False), quiet=True)
+    assert "preset" not in json.loads(RunFolder(tmp_path / "other").summary.read_text())
